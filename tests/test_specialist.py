@@ -1,0 +1,218 @@
+import numpy as np
+import pytest
+import torch
+
+from robodual.policies.conditioning import shifted_window
+from robodual.records import SpecialistCondition
+from robodual.specialist.aggregation import TemporalAggregator
+from robodual.specialist.configuration import SpecialistConfig, SensorConfig, cpu, paper
+from robodual.specialist.diffusion import guided, make_scheduler, sample, training_loss
+from robodual.specialist.modeling import SpecialistModel
+
+
+def tiny_cfg(**kw) -> SpecialistConfig:
+    sensors = [SensorConfig(name="observation.images.cam", image_size=16, patch_size=8, layers=1, heads=2, width=32)]
+    base = dict(action_dim=3, proprio_dim=2, chunk_size=6, layers=2, heads=2, width=32, latent_dim=12, sensors=sensors)
+    base.update(kw)
+    return SpecialistConfig(**base)
+
+
+def make_cond(B=2, L=5, seed=0) -> SpecialistCondition:
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(B, L, dtype=torch.bool)
+    mask[0, -2:] = False
+    return SpecialistCondition(
+        proprio=torch.randn(B, 2, generator=g),
+        images={"observation.images.cam": torch.rand(B, 3, 16, 16, generator=g)},
+        latents=torch.randn(B, L, 12, generator=g),
+        latents_mask=mask,
+    )
+
+
+def randomize(model: torch.nn.Module, seed=0) -> None:
+    """adaLN-Zero starts with every branch closed; open them so tests see real computation."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+
+
+def test_paper_preset_matches_table5_and_parameter_count():
+    cfg = paper()
+    assert (cfg.layers, cfg.heads, cfg.width, cfg.mlp_ratio, cfg.chunk_size) == (6, 8, 256, 4.0, 8)
+    s = cfg.sensors[0]
+    assert (s.layers, s.heads, s.width, s.mlp_ratio, s.patch_size, s.image_size) == (6, 8, 256, 4.0, 16, 224)
+    assert (s.resampler_layers, s.resampler_tokens, s.resampler_mlp_ratio) == (1, 8, 4.0)
+    assert (cfg.num_train_timesteps, cfg.num_inference_steps, cfg.prediction_type) == (100, 5, "sample")
+    assert (cfg.proprio_drop_prob, cfg.latents_drop_prob, cfg.guidance_scale, cfg.aggregation_m) == (0.1, 0.1, 3.0, 0.1)
+    parts = SpecialistModel(cfg).parameter_breakdown()
+    # The paper states 16.2M for DiT + one ViT encoder + one resampler.
+    assert 15.5e6 < parts["total"] < 16.9e6, parts
+    assert 4.5e6 < parts["encoder[observation.images.rgb]"] < 6.5e6
+    assert parts["dit"] > 9e6
+
+
+def test_action_tokens_are_causal():
+    torch.manual_seed(0)
+    model = SpecialistModel(tiny_cfg()).eval()
+    randomize(model)
+    cond = make_cond()
+    noisy = torch.randn(2, 6, 3)
+    t = torch.tensor([10, 50])
+    with torch.no_grad():
+        out = model(noisy, t, cond)
+        for j in range(1, 6):
+            changed = noisy.clone()
+            changed[:, j:] += torch.randn(2, 6 - j, 3)
+            out2 = model(changed, t, cond)
+            torch.testing.assert_close(out2[:, :j], out[:, :j], rtol=0, atol=1e-5)
+            assert (out2[:, j] - out[:, j]).abs().max() > 1e-3  # token j itself does depend on its input
+
+
+def test_padding_mask_hides_latent_tokens():
+    model = SpecialistModel(tiny_cfg()).eval()
+    randomize(model)
+    cond = make_cond()
+    noisy, t = torch.randn(2, 6, 3), torch.tensor([3, 3])
+    with torch.no_grad():
+        out = model(noisy, t, cond)
+        cond.latents[0, -2:] += 100.0  # masked positions of sample 0
+        out2 = model(noisy, t, cond)
+        torch.testing.assert_close(out2[0], out[0], rtol=0, atol=1e-5)
+        cond.latents[1, -1] += 100.0  # a real token of sample 1
+        assert (model(noisy, t, cond)[1] - out[1]).abs().max() > 1e-3
+
+
+def test_dropped_conditions_are_ignored():
+    model = SpecialistModel(tiny_cfg()).eval()
+    randomize(model)
+    noisy, t = torch.randn(2, 6, 3), torch.tensor([3, 7])
+    drop = {"proprio": torch.ones(2, dtype=torch.bool), "latents": torch.ones(2, dtype=torch.bool)}
+    with torch.no_grad():
+        a = model(noisy, t, make_cond(seed=1), drop)
+        c2 = make_cond(seed=1)
+        c2.proprio += 5
+        c2.latents += 5
+        b = model(noisy, t, c2, drop)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+
+
+def test_guidance_math():
+    c, u = torch.tensor([2.0, 0.0]), torch.tensor([1.0, 1.0])
+    torch.testing.assert_close(guided(c, u, 3.0), torch.tensor([4.0, -2.0]))
+    torch.testing.assert_close(guided(c, u, 1.0), c)
+    torch.testing.assert_close(guided(c, u, 0.0), u)
+
+
+def test_sampling_with_guidance_scale_one_equals_conditional_only():
+    cfg = tiny_cfg()
+    model = SpecialistModel(cfg).eval()
+    randomize(model)
+    sched = make_scheduler(cfg)
+    cond = make_cond()
+    noise = torch.randn(2, 6, 3)
+    g1 = sample(model, sched, cond, guidance_scale=1.0, noise=noise)
+    # manual conditional-only DDIM loop
+    enc = model.encode_condition(cond)
+    sched.set_timesteps(cfg.num_inference_steps)
+    x = noise.clone()
+    with torch.no_grad():
+        for t in sched.timesteps:
+            x = sched.step(model.denoise(x, t.expand(2), enc), t, x).prev_sample
+    torch.testing.assert_close(g1, x, rtol=0, atol=1e-5)
+    g3 = sample(model, sched, cond, guidance_scale=3.0, noise=noise)
+    assert (g3 - g1).abs().max() > 1e-4
+    assert g3.abs().max() <= 1.0 + 1e-6  # clip_sample keeps normalised actions in range
+
+
+def test_scheduler_round_trip_and_exact_predictor():
+    """With a perfect clean-sample predictor, 5 DDIM steps recover the sample from pure noise."""
+    cfg = tiny_cfg()
+    sched = make_scheduler(cfg)
+    assert sched.config.num_train_timesteps == 100 and sched.config.prediction_type == "sample"
+    x0 = torch.rand(4, 6, 3) * 2 - 1
+    noise = torch.randn_like(x0)
+    t = torch.full((4,), 99)
+    xt = sched.add_noise(x0, noise, t)
+    ab = sched.alphas_cumprod[99]
+    torch.testing.assert_close(xt, ab.sqrt() * x0 + (1 - ab).sqrt() * noise)
+    sched.set_timesteps(5)
+    assert len(sched.timesteps) == 5
+    x = noise
+    for step_t in sched.timesteps:
+        x = sched.step(x0, step_t, x).prev_sample
+    torch.testing.assert_close(x, x0, rtol=0, atol=1e-4)
+
+
+def test_training_reduces_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = SpecialistModel(cfg)
+    sched = make_scheduler(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    cond = make_cond(B=8, seed=3)
+    actions = torch.rand(8, 6, 3) * 2 - 1
+    def eval_loss():
+        with torch.no_grad():
+            return training_loss(model, cfg, sched, actions, cond, generator=torch.Generator().manual_seed(123)).item()
+
+    before = eval_loss()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(200):
+        loss = training_loss(model, cfg, sched, actions, cond, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert eval_loss() < 0.7 * before
+
+
+def test_channels_follow_the_sensor_config():
+    sensors = [SensorConfig(name="observation.images.depth", channels=1, image_size=16, patch_size=8, layers=1, heads=2, width=32)]
+    model = SpecialistModel(tiny_cfg(sensors=sensors))
+    cond = make_cond()
+    cond.images = {"observation.images.depth": torch.rand(2, 1, 16, 16)}
+    assert model(torch.randn(2, 6, 3), torch.tensor([1, 2]), cond).shape == (2, 6, 3)
+    cond.images = {"observation.images.depth": torch.rand(2, 3, 16, 16)}
+    with pytest.raises(ValueError, match="expected 1 channels"):
+        model(torch.randn(2, 6, 3), torch.tensor([1, 2]), cond)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="encoder"):
+        SensorConfig(name="x", encoder="resnet").validate()
+    with pytest.raises(ValueError, match="multiple of patch_size"):
+        SensorConfig(name="x", image_size=100, patch_size=16).validate()
+    with pytest.raises(ValueError, match="guided_conditions"):
+        tiny_cfg(guided_conditions=("colour",)).validate()
+    with pytest.raises(ValueError, match="unknown fields"):
+        SpecialistConfig.from_dict({"layerz": 3})
+    cfg = cpu(["observation.images.a", "observation.images.b"])
+    assert SpecialistConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_temporal_aggregation_weights_oldest_most():
+    agg = TemporalAggregator(chunk_size=3, m=0.1)
+    agg.add(np.array([[0.0], [1.0], [2.0]]))
+    assert agg.pop()[0] == 0.0
+    agg.add(np.array([[10.0], [11.0], [12.0]]))
+    w = np.exp(-0.1 * np.arange(2))
+    np.testing.assert_allclose(agg.pop()[0], (w[0] * 1.0 + w[1] * 10.0) / w.sum())
+    agg.add(np.array([[20.0], [21.0], [22.0]]))
+    w = np.exp(-0.1 * np.arange(3))
+    np.testing.assert_allclose(agg.pop()[0], (w @ np.array([2.0, 11.0, 20.0])) / w.sum())
+    agg.add(np.array([[30.0], [31.0], [32.0]]))  # the first chunk no longer covers this step
+    np.testing.assert_allclose(agg.pop()[0], (w @ np.array([12.0, 21.0, 30.0])) / w.sum())
+
+
+def test_shifted_window_on_a_hand_made_sequence():
+    gen = torch.arange(8, dtype=torch.float32).view(1, 8, 1)  # action j is meant for tick t_g + j
+    acts, mask = shifted_window(gen, age=0, chunk_size=4)
+    assert acts[0, :, 0].tolist() == [0, 1, 2, 3] and mask.all()
+    acts, mask = shifted_window(gen, age=3, chunk_size=4)
+    assert acts[0, :, 0].tolist() == [3, 4, 5, 6] and mask.all()
+    acts, mask = shifted_window(gen, age=6, chunk_size=4)  # only k_g - age = 2 left
+    assert acts[0, :, 0].tolist() == [6, 7, 0, 0] and mask[0].tolist() == [True, True, False, False]
+    acts, mask = shifted_window(gen, age=8, chunk_size=4)
+    assert not mask.any()
+    with pytest.raises(ValueError):
+        shifted_window(gen, age=-1, chunk_size=4)
