@@ -21,6 +21,9 @@ class TextEmbedder:
 
     def __init__(self, path: str | None = None, max_tokens: int = 32, device: str | torch.device = "cpu"):
         from transformers import AutoModel, AutoTokenizer
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()
 
         path = path or default_text_model_path()
         if not (Path(path) / "config.json").is_file():

@@ -139,9 +139,7 @@ class SpecialistConfig:
 def paper(sensor_names: list[str] | None = None, **overrides: Any) -> SpecialistConfig:
     """Exactly Table 5: DiT 6x8x256 (MLP 4, k_s 8), ViT 6x8x256 patch 16 at 224 px, resampler 1 layer 8 tokens."""
     sensors = [SensorConfig(name=n) for n in (sensor_names or ["observation.images.rgb"])]
-    cfg = SpecialistConfig(sensors=sensors, **overrides)
-    cfg.validate()
-    return cfg
+    return _build(dict(sensors=sensors), overrides)
 
 
 def cpu(sensor_names: list[str] | None = None, image_size: int = 64, **overrides: Any) -> SpecialistConfig:
@@ -150,7 +148,15 @@ def cpu(sensor_names: list[str] | None = None, image_size: int = 64, **overrides
         SensorConfig(name=n, image_size=image_size, layers=2, heads=4, width=128, patch_size=8, resampler_tokens=8)
         for n in (sensor_names or ["observation.images.rgb"])
     ]
-    cfg = SpecialistConfig(layers=4, heads=4, width=128, sensors=sensors, **overrides)
+    return _build(dict(layers=4, heads=4, width=128, sensors=sensors), overrides)
+
+
+def _build(base: dict[str, Any], overrides: dict[str, Any]) -> SpecialistConfig:
+    known = {f.name for f in fields(SpecialistConfig)}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ValueError(f"specialist config: unknown fields {sorted(unknown)}; known: {sorted(known)}")
+    cfg = SpecialistConfig(**{**base, **overrides})
     cfg.validate()
     return cfg
 

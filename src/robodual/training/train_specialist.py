@@ -63,19 +63,18 @@ def build_policy_config(tc: TrainConfig, ds: LeRobotDataset, text_dim: int) -> S
         for s in spec.sensors:
             s.image_size = tc.image_size
         spec.validate()
-    return SpecialistPolicyConfig(specialist=spec, extra={"dataset": str(ds.root), "preset": tc.preset})
+    extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": int(ds.features[image_keys[0]]["shape"][0])}
+    return SpecialistPolicyConfig(specialist=spec, extra=extra)
 
 
-def _prepare_run(tc: TrainConfig, resume: bool, info: DistInfo) -> tuple[TrainConfig, Path | None]:
+def _resolve_run(tc: TrainConfig, resume: bool) -> tuple[TrainConfig, Path | None]:
+    """The config to train with and the checkpoint to resume from; writes nothing."""
     run = Path(tc.out)
     cfg_file = run / "train_config.json"
     ckpt = latest_checkpoint(run) if run.exists() else None
     if not resume:
         if cfg_file.exists() or ckpt is not None:
             raise FileExistsError(f"run directory {run} already holds a run; pass --resume to continue it or choose another --out")
-        if info.is_main:
-            run.mkdir(parents=True, exist_ok=True)
-            cfg_file.write_text(tc.to_json())
         return tc, None
     if not cfg_file.exists():
         raise FileNotFoundError(f"--resume: {run} holds no run (no train_config.json)")
@@ -97,15 +96,19 @@ def train_specialist(tc: TrainConfig, resume: bool = False, progress: bool = Tru
 def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, threads: int | None) -> Path:
     if threads:
         torch.set_num_threads(threads)
-    tc, ckpt = _prepare_run(tc, resume, info)
-    info.barrier()
+    tc, ckpt = _resolve_run(tc, resume)
     run, device = Path(tc.out), info.device
     amp = tc.mixed_precision == "bf16" or (tc.mixed_precision == "auto" and device.type == "cuda")
 
     ds = LeRobotDataset(tc.dataset)
     text = TextEmbedder()
-    pcfg = build_policy_config(tc, ds, text.dim)
-    stats = {k: NormStats.from_dict(ds.stats[k]) if isinstance(ds.stats[k], dict) and "mean" in ds.stats[k] and not hasattr(ds.stats[k]["mean"], "shape") else NormStats(**{s: np.asarray(ds.stats[k][s], dtype=np.float32) for s in ("mean", "std", "min", "max")}) for k in (STATE_KEY, ACTION_KEY)}
+    pcfg = build_policy_config(tc, ds, text.dim)  # validates the dataset before anything is written
+    if info.is_main and ckpt is None:
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "train_config.json").write_text(tc.to_json())
+    info.barrier()
+    stats = {k: NormStats.from_stats(ds.stats[k]) for k in (STATE_KEY, ACTION_KEY)}
+    torch.manual_seed(tc.seed)  # identical initial weights on every rank and every run
     policy = SpecialistPolicy(pcfg, stats).to(device)
     policy._text = text
     task_lat, task_mask = text.encode(list(ds.tasks))

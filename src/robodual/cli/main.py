@@ -1,0 +1,163 @@
+"""The `robodual` command: parses arguments and calls the library, nothing more."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+
+def _csv(s: str) -> list[str]:
+    return [x.strip() for x in s.split(",") if x.strip()]
+
+
+def cmd_collect(a: argparse.Namespace) -> None:
+    from ..envs import resolve_tasks
+    from ..envs.collect import collect
+
+    tasks = resolve_tasks(a.env, a.tasks)
+    summary = collect(
+        a.env, tasks, a.episodes, image_size=a.image_size, cameras=_csv(a.cameras), out=a.out,
+        seed_start=a.seed_start, resume=a.resume, use_videos=not a.images,
+    )
+    print(json.dumps(summary, indent=2, default=str))
+
+
+def _train_config(a: argparse.Namespace):
+    from ..training.config import TrainConfig
+
+    overrides = json.loads(a.set) if a.set else {}
+    return TrainConfig(
+        dataset=a.dataset, out=a.out, preset=a.preset, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
+        seed=a.seed, save_every=a.save_every, logger=a.logger, device=a.device,
+        cameras=_csv(a.cameras) if a.cameras else None, image_size=a.image_size, overrides=overrides,
+    )
+
+
+def cmd_train_specialist(a: argparse.Namespace) -> None:
+    from ..training.train_specialist import train_specialist
+
+    final = train_specialist(_train_config(a), resume=a.resume, threads=a.threads)
+    print(f"policy saved to {final}")
+
+
+def cmd_eval(a: argparse.Namespace) -> None:
+    from ..envs import resolve_tasks
+    from ..evaluation.rollout import evaluate, load_instructions, parse_seeds
+    from ..policies import from_pretrained
+
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    policy = from_pretrained(a.policy, device=a.device)
+    tasks = resolve_tasks(a.env, a.tasks)
+    info = evaluate(
+        policy, env_name=a.env, tasks=tasks, episodes=a.episodes, out=a.out,
+        seeds=parse_seeds(a.seeds, a.episodes), instructions=load_instructions(a.instructions, tasks),
+        max_steps=a.max_steps, videos=a.videos,
+    )
+    print(json.dumps({"per_task": {t: v["pc_success"] for t, v in info["per_task"].items()},
+                      "overall": info["overall"]}, indent=2))
+
+
+def cmd_bench_specialist(a: argparse.Namespace) -> None:
+    from ..evaluation.bench import bench_specialist
+
+    res = bench_specialist(a.preset, threads=a.threads, image_size=a.image_size)
+    print(json.dumps(res, indent=2 if not a.json else None))
+
+
+def cmd_quickstart(a: argparse.Namespace) -> None:
+    from ..evaluation.quickstart import run_quickstart
+
+    run_quickstart(a.out, threads=a.threads, fast=a.fast)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="robodual", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("quickstart", help="collect Meta-World demos, train a specialist on CPU, evaluate it")
+    q.add_argument("--out", default="runs/quickstart")
+    q.add_argument("--threads", type=int, default=None)
+    q.add_argument("--fast", action="store_true", help="a tiny smoke-test version (minutes, no learning expected)")
+    q.set_defaults(fn=cmd_quickstart)
+
+    c = sub.add_parser("collect", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
+    c.add_argument("--env", default="metaworld")
+    c.add_argument("--tasks", required=True, help="comma list of task names, or mt10 / mt50")
+    c.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
+    c.add_argument("--image-size", type=int, default=96)
+    c.add_argument("--cameras", default="corner2")
+    c.add_argument("--out", required=True)
+    c.add_argument("--seed-start", type=int, default=0)
+    c.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
+    c.add_argument("--images", action="store_true", help="store frames as PNG images instead of mp4 video")
+    c.set_defaults(fn=cmd_collect)
+
+    t = sub.add_parser("train", help="train a model")
+    tsub = t.add_subparsers(dest="what", required=True)
+    ts = tsub.add_parser("specialist", help="train the DiT specialist")
+    ts.add_argument("--dataset", required=True)
+    ts.add_argument("--preset", choices=["paper", "cpu"], default="cpu")
+    ts.add_argument("--steps", type=int, default=10_000)
+    ts.add_argument("--batch-size", type=int, default=64)
+    ts.add_argument("--lr", type=float, default=1e-4)
+    ts.add_argument("--out", required=True)
+    ts.add_argument("--resume", action="store_true")
+    ts.add_argument("--seed", type=int, default=0)
+    ts.add_argument("--save-every", type=int, default=1000)
+    ts.add_argument("--cameras", default=None, help="subset of the dataset's cameras (default: all)")
+    ts.add_argument("--image-size", type=int, default=None)
+    ts.add_argument("--logger", choices=["tensorboard", "wandb", "none"], default="tensorboard")
+    ts.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    ts.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ts.add_argument("--set", default=None, help='JSON of specialist config overrides, e.g. \'{"guidance_scale": 1.0}\'')
+    ts.set_defaults(fn=cmd_train_specialist)
+
+    e = sub.add_parser("eval", help="roll out a policy in simulation")
+    e.add_argument("--policy", required=True, help="a training run or policy directory")
+    e.add_argument("--env", default="metaworld")
+    e.add_argument("--tasks", required=True)
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--out", required=True)
+    e.add_argument("--seeds", default=None, help="'A-B' or 'A,B,C' (default: seeds collection never uses)")
+    e.add_argument("--instructions", default=None, help="JSON file: task -> list of instructions")
+    e.add_argument("--max-steps", type=int, default=None)
+    e.add_argument("--videos", type=int, default=1, help="episodes per task to record")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--threads", type=int, default=None)
+    e.set_defaults(fn=cmd_eval)
+
+    b = sub.add_parser("bench", help="measure speed")
+    bsub = b.add_subparsers(dest="what", required=True)
+    bs = bsub.add_parser("specialist", help="latency of one control step at batch 1")
+    bs.add_argument("--preset", choices=["paper", "cpu"], default="paper")
+    bs.add_argument("--image-size", type=int, default=None)
+    bs.add_argument("--threads", type=int, default=None)
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(fn=cmd_bench_specialist)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, NotADirectoryError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"robodual: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("robodual: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

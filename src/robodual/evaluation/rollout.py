@@ -1,0 +1,162 @@
+"""Policy rollouts in simulation and the `eval_info.json` they produce (LeRobot's key names)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..envs import IMAGE_KEY_PREFIX, make_env
+from .video import write_video
+
+DEFAULT_EVAL_SEED_START = 100_000  # collection uses seeds from 0 upward
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    seed: int
+    success: bool
+    steps: int
+    sum_reward: float
+    instruction: str
+    video: str | None = None
+
+
+def parse_seeds(spec: str | None, n: int) -> list[int]:
+    """'A-B' (inclusive) or 'A,B,C'; default: n seeds from DEFAULT_EVAL_SEED_START."""
+    if not spec:
+        return list(range(DEFAULT_EVAL_SEED_START, DEFAULT_EVAL_SEED_START + n))
+    try:
+        if "-" in spec and "," not in spec:
+            a, b = (int(x) for x in spec.split("-"))
+            if b < a:
+                raise ValueError
+            return list(range(a, b + 1))
+        return [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds must look like 'A-B' or 'A,B,C' with integers, got {spec!r}") from None
+
+
+def load_instructions(path: str | Path | None, tasks: list[str]) -> dict[str, list[str]]:
+    """A JSON map task -> list of instructions, used one per episode in turn."""
+    if path is None:
+        return {}
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"--instructions {path}: cannot read a JSON object: {e}") from None
+    if not isinstance(d, dict) or not all(
+        isinstance(v, list) and v and all(isinstance(s, str) for s in v) for v in d.values()
+    ):
+        raise ValueError(f"--instructions {path}: expected a JSON object mapping task -> non-empty list of strings")
+    unknown = set(d) - set(tasks)
+    if unknown:
+        raise ValueError(f"--instructions {path}: tasks {sorted(unknown)} are not being evaluated ({tasks})")
+    return d
+
+
+def policy_cameras(policy) -> list[str]:
+    cams = []
+    for key in policy.image_keys:
+        if not key.startswith(IMAGE_KEY_PREFIX):
+            raise ValueError(f"policy image key {key!r} is not a camera ('{IMAGE_KEY_PREFIX}<name>')")
+        cams.append(key[len(IMAGE_KEY_PREFIX):])
+    return cams
+
+
+def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record: bool) -> tuple[EpisodeResult, list]:
+    policy.reset()
+    obs = env.reset(seed=seed)
+    frames, total, success, steps = [], 0.0, False, 0
+    video_key = policy.image_keys[0] if policy.image_keys else None
+    for steps in range(1, max_steps + 1):
+        if record and video_key:
+            frames.append(obs[video_key])
+        action = policy.select_action(obs, instruction)
+        obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
+        total += float(reward)
+        if info.get("success"):
+            success = True
+            break
+        if terminated or truncated:
+            break
+    if record and video_key:
+        frames.append(obs[video_key])
+    return EpisodeResult(env.task, seed, success, steps, total, instruction), frames
+
+
+def evaluate(
+    policy,
+    *,
+    env_name: str,
+    tasks: list[str],
+    episodes: int,
+    out: str | Path,
+    seeds: list[int] | None = None,
+    instructions: dict[str, list[str]] | None = None,
+    image_size: int | None = None,
+    max_steps: int | None = None,
+    videos: int = 1,
+    progress: bool = True,
+) -> dict:
+    """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = seeds if seeds is not None else parse_seeds(None, episodes)
+    if len(seeds) < episodes:
+        raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
+    cams = policy_cameras(policy)
+    size = image_size or policy.config.extra.get("image_size") or policy.config.specialist.sensors[0].image_size
+    results: list[EpisodeResult] = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=episodes * len(tasks), desc="eval", disable=not progress, dynamic_ncols=True)
+    for task in tasks:
+        env = make_env(env_name, task, seed=seeds[0], cameras=cams, image_size=size)
+        try:
+            texts = (instructions or {}).get(task) or [env.instruction]
+            limit = max_steps or env.max_episode_steps
+            for i in range(episodes):
+                res, frames = run_episode(env, policy, seeds[i], texts[i % len(texts)], limit, record=i < videos)
+                if frames:
+                    res.video = str(write_video(out / "videos" / f"{task}_ep{i:03d}_seed{seeds[i]}.mp4", frames, env.fps).relative_to(out))
+                results.append(res)
+                bar.update(1)
+                done = sum(r.success for r in results)
+                bar.set_postfix(task=task, success=f"{done}/{len(results)}")
+        finally:
+            env.close()
+    bar.close()
+    info = summarize(results, time.perf_counter() - t0)
+    info["env"] = env_name
+    tmp = out / ".eval_info.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2))
+    tmp.replace(out / "eval_info.json")
+    return info
+
+
+def summarize(results: list[EpisodeResult], eval_s: float) -> dict:
+    per_task: dict[str, dict] = {}
+    for task in dict.fromkeys(r.task for r in results):
+        rs = [r for r in results if r.task == task]
+        per_task[task] = {
+            "pc_success": 100.0 * sum(r.success for r in rs) / len(rs),
+            "n_episodes": len(rs),
+            "avg_sum_reward": float(np.mean([r.sum_reward for r in rs])),
+            "avg_steps": float(np.mean([r.steps for r in rs])),
+            "video_paths": [r.video for r in rs if r.video],
+        }
+    return {
+        "per_episode": [r.__dict__ for r in results],
+        "per_task": per_task,
+        "overall": {
+            "pc_success": 100.0 * sum(r.success for r in results) / max(1, len(results)),
+            "n_episodes": len(results),
+            "avg_sum_reward": float(np.mean([r.sum_reward for r in results])) if results else 0.0,
+            "eval_s": round(eval_s, 1),
+        },
+    }

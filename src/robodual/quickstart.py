@@ -1,0 +1,81 @@
+"""`robodual quickstart`: the whole specialist pipeline on an embedded default, on a CPU.
+
+Collects scripted Meta-World demonstrations, trains the `cpu` preset specialist on them and
+evaluates it on seeds the demonstrations never used. Chosen to finish in well under 30 minutes
+on two CPU cores; the README states what it reaches.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class QuickstartPlan:
+    # Tasks whose goal is an object the camera sees clearly (no few-pixel goal markers).
+    tasks: list[str] = field(default_factory=lambda: ["drawer-open", "button-press-topdown", "door-open", "drawer-close"])
+    cameras: list[str] = field(default_factory=lambda: ["corner2"])
+    image_size: int = 64
+    episodes: int = 30
+    steps: int = 6000
+    batch_size: int = 64
+    eval_episodes: int = 10
+    eval_max_steps: int = 300
+
+
+FAST = QuickstartPlan(tasks=["drawer-close"], episodes=2, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30)
+
+
+def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False) -> dict:
+    import torch
+
+    from .envs.collect import collect
+    from .evaluation.rollout import evaluate
+    from .policies import from_pretrained
+    from .training.config import TrainConfig
+    from .training.train_specialist import train_specialist
+
+    if threads:
+        torch.set_num_threads(threads)
+    plan = FAST if fast else QuickstartPlan()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    data = out / "dataset"
+    print(f"[1/3] collecting {plan.episodes} expert episodes of {plan.tasks} -> {data}")
+    collect("metaworld", plan.tasks, plan.episodes, image_size=plan.image_size, cameras=plan.cameras,
+            out=data, resume=data.exists())
+    times["collect_s"] = time.perf_counter() - t0
+
+    run = out / "specialist"
+    print(f"[2/3] training the cpu-preset specialist for {plan.steps} steps -> {run}")
+    t1 = time.perf_counter()
+    tc = TrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
+                     save_every=max(1, plan.steps // 4))
+    train_specialist(tc, resume=(run / "train_config.json").exists())
+    times["train_s"] = time.perf_counter() - t1
+
+    print(f"[3/3] evaluating on {plan.eval_episodes} unseen seeds per task")
+    t2 = time.perf_counter()
+    policy = from_pretrained(run)
+    info = evaluate(policy, env_name="metaworld", tasks=plan.tasks, episodes=plan.eval_episodes,
+                    out=out / "eval", max_steps=plan.eval_max_steps)
+    times["eval_s"] = time.perf_counter() - t2
+    times["total_s"] = time.perf_counter() - t0
+
+    summary = {
+        "per_task_pc_success": {t: v["pc_success"] for t, v in info["per_task"].items()},
+        "overall_pc_success": info["overall"]["pc_success"],
+        "times_s": {k: round(v, 1) for k, v in times.items()},
+        "plan": asdict(plan),
+        "eval_info": str(out / "eval" / "eval_info.json"),
+        "policy": str(run),
+    }
+    (out / "quickstart_summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2))
+    return summary

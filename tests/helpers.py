@@ -1,0 +1,31 @@
+"""Small synthetic datasets for tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from robodual.data.lerobot_format import LeRobotDatasetWriter
+
+CAM = "observation.images.cam"
+
+
+def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 12, size: int = 16, seed: int = 0) -> Path:
+    """Images whose brightness encodes the action, so a policy has something to learn."""
+    rng = np.random.default_rng(seed)
+    features = {
+        CAM: {"dtype": "image", "shape": [size, size, 3], "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": [4], "names": ["x", "y", "z", "grip"]},
+        "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "grip"]},
+    }
+    w = LeRobotDatasetWriter.create(root, fps=10, features=features, robot_type="test", use_videos=False)
+    for e in range(episodes):
+        act = rng.uniform(-1, 1, size=(length, 4)).astype(np.float32)
+        img = np.broadcast_to(((act[:, :1] + 1) * 120).astype(np.uint8)[:, :, None, None], (length, size, size, 3)).copy()
+        w.add_episode(
+            {CAM: img, "observation.state": rng.normal(size=(length, 4)).astype(np.float32), "action": act},
+            task=["push the block", "open the drawer"][e % 2],
+        )
+    w.close()
+    return root

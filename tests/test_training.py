@@ -1,0 +1,125 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from helpers import write_synthetic_dataset
+from robodual.policies import from_pretrained
+from robodual.training import train_specialist as ts
+from robodual.training.checkpoint import latest_checkpoint
+from robodual.training.config import TrainConfig
+
+TINY = {"layers": 1, "width": 32, "heads": 2}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("ds") / "ds")
+
+
+def cfg(dataset, out, steps=6, **kw):
+    return TrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2,
+                       logger="none", random_shift=1, overrides=dict(TINY), **kw)
+
+
+def weights(run: Path) -> dict:
+    return load_file(str(latest_checkpoint(run) / "pretrained_model" / "model.safetensors"))
+
+
+def test_train_saves_a_loadable_policy_with_stats(dataset, tmp_path):
+    final = ts.train_specialist(cfg(dataset, tmp_path / "run", steps=4), progress=False)
+    policy = from_pretrained(tmp_path / "run")
+    assert final.is_dir() and policy.config.specialist.width == 32
+    assert set(policy.stats) == {"observation.state", "action"}
+    obs = {"observation.images.cam": torch.zeros(16, 16, 3, dtype=torch.uint8).numpy(),
+           "observation.state": torch.zeros(4).numpy()}
+    action = policy.select_action(obs, "push the block")
+    assert action.shape == (4,)
+    lo, hi = policy.stats["action"].min, policy.stats["action"].max
+    assert ((action >= lo - 1e-4) & (action <= hi + 1e-4)).all()  # un-normalised into the data's range
+    assert (tmp_path / "run" / "train_summary.json").is_file()
+
+
+def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, monkeypatch):
+    ts.train_specialist(cfg(dataset, tmp_path / "full"), progress=False)
+
+    calls = {"n": 0}
+    real = ts.random_shift
+
+    def dying_shift(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:  # during step index 5, after the checkpoint at step 4
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(ts, "random_shift", dying_shift)
+    with pytest.raises(KeyboardInterrupt):
+        ts.train_specialist(cfg(dataset, tmp_path / "cut"), progress=False)
+    monkeypatch.setattr(ts, "random_shift", real)
+    assert latest_checkpoint(tmp_path / "cut").name == "step-0000004"
+    with pytest.raises(FileExistsError, match="--resume"):
+        ts.train_specialist(cfg(dataset, tmp_path / "cut"), progress=False)
+    ts.train_specialist(cfg(dataset, tmp_path / "cut"), resume=True, progress=False)
+
+    a, b = weights(tmp_path / "full"), weights(tmp_path / "cut")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    sa = torch.load(latest_checkpoint(tmp_path / "full") / "training_state.pt", weights_only=False)
+    sb = torch.load(latest_checkpoint(tmp_path / "cut") / "training_state.pt", weights_only=False)
+    assert sa["step"] == sb["step"] == 6
+    assert sa["lr_scheduler"]["last_epoch"] == sb["lr_scheduler"]["last_epoch"]
+
+
+def test_interrupted_checkpoint_write_keeps_the_previous_one(dataset, tmp_path, monkeypatch):
+    ts.train_specialist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
+    before = weights(tmp_path / "run")
+    from robodual.training import checkpoint as ck
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ck.torch, "save", boom)
+    with pytest.raises(KeyboardInterrupt):
+        ts.train_specialist(cfg(dataset, tmp_path / "run", steps=4), resume=True, progress=False)
+    monkeypatch.undo()
+    assert latest_checkpoint(tmp_path / "run").name == "step-0000002"
+    assert not [p for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.startswith(".")]
+    after = weights(tmp_path / "run")
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_two_process_ddp_ends_with_identical_weights(dataset, tmp_path):
+    dump = tmp_path / "dump"
+    dump.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    worker = Path(__file__).with_name("train_worker.py")
+    r = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+         str(worker), str(dataset), str(tmp_path / "run"), str(dump)],
+        env=env, capture_output=True, text=True, timeout=240, cwd=Path(__file__).parent,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    w0, w1 = load_file(str(dump / "rank0.safetensors")), load_file(str(dump / "rank1.safetensors"))
+    for k in w0:
+        torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=k)
+    # and training did move the weights away from the zero-initialised output layer
+    assert w0["action_out.weight"].abs().sum() > 0
+
+
+def test_bad_inputs_give_clear_errors(dataset, tmp_path):
+    with pytest.raises(ValueError, match="camera 'nope'"):
+        ts.train_specialist(cfg(dataset, tmp_path / "a", cameras=["nope"]), progress=False)
+    with pytest.raises(ValueError, match="steps"):
+        ts.train_specialist(cfg(dataset, tmp_path / "b", steps=0), progress=False)
+    bad = tmp_path / "badpolicy"
+    bad.mkdir()
+    (bad / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt policy config"):
+        from_pretrained(bad)
+    with pytest.raises(FileNotFoundError, match="neither a policy directory"):
+        from_pretrained(tmp_path / "missing")
