@@ -110,7 +110,7 @@ def test_roundtrip_video(tmp_path):
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
     assert list(info["features"])[-5:] == ["timestamp", "frame_index", "episode_index", "index", "task_index"]
     vinfo = info["features"][CAM]["info"]
-    assert vinfo["video.codec"] == "h264" and vinfo["video.pix_fmt"] == "yuv420p" and vinfo["video.fps"] == FPS
+    assert vinfo["video.codec"] == "h264" and vinfo["video.pix_fmt"] == "yuv444p" and vinfo["video.fps"] == FPS
     assert (vinfo["video.height"], vinfo["video.width"]) == (H, W)
     for i in range(3):
         assert (root / f"data/chunk-000/file-{i:03d}.parquet").exists()
@@ -489,7 +489,8 @@ def test_reads_lerobot_packed_layout_and_resumes(tmp_path):
     # appending to it continues the numbering in new files
     codec = ds.info["features"][CAM]["info"]["video.codec"]
     w = LeRobotDatasetWriter.create(root, fps=FPS, features=make_features(), resume=True,
-                                    vcodec="libsvtav1" if codec == "av1" else "libx264", crf=10)
+                                    vcodec="libsvtav1" if codec == "av1" else "libx264", crf=10,
+                                    pix_fmt=ds.info["features"][CAM]["info"]["video.pix_fmt"])
     new = make_episode(6, 5)
     assert w.add_episode(new, "close the drawer") == 2
     w.close()

@@ -886,7 +886,7 @@ class LeRobotDatasetWriter:
     """Appends episodes to a LeRobot v3.0 dataset, one atomic commit per episode.
 
     Use :meth:`create`. Encoding options (keyword-only in ``create``): ``vcodec`` ("libx264"),
-    ``pix_fmt`` ("yuv420p"), ``crf`` (14), ``gop`` (2, LeRobot's default keyframe interval),
+    ``pix_fmt`` ("yuv444p": full-resolution colour keeps few-pixel goal markers intact), ``crf`` (14), ``gop`` (2, LeRobot's default keyframe interval),
     ``preset`` ("medium"), ``encoder_threads`` (1), ``png_compress_level`` (6, for ``image`` storage),
     ``chunks_size`` (1000 files per chunk directory).
     """
@@ -906,7 +906,7 @@ class LeRobotDatasetWriter:
         use_videos: bool = True,
         resume: bool = False,
         vcodec: str = "libx264",
-        pix_fmt: str = "yuv420p",
+        pix_fmt: str = "yuv444p",
         crf: int | None = 14,
         gop: int | None = 2,
         preset: str | None = "medium",

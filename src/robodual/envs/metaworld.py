@@ -51,7 +51,7 @@ ENV_NAME = "metaworld"
 
 #: All cameras defined in Meta-World's Sawyer scene.
 CAMERAS = ["corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV"]
-DEFAULT_CAMERAS = ["corner2"]
+DEFAULT_CAMERAS = ["topview"]  # best object localisation per pixel at 64-96 px
 
 
 
