@@ -490,7 +490,7 @@ def test_reads_lerobot_packed_layout_and_resumes(tmp_path):
     codec = ds.info["features"][CAM]["info"]["video.codec"]
     w = LeRobotDatasetWriter.create(root, fps=FPS, features=make_features(), resume=True,
                                     vcodec="libsvtav1" if codec == "av1" else "libx264", crf=10,
-                                    pix_fmt=ds.info["features"][CAM]["info"]["video.pix_fmt"])
+                                    pix_fmt=ds.info["features"][CAM]["info"].get("video.pix_fmt", "yuv420p"))
     new = make_episode(6, 5)
     assert w.add_episode(new, "close the drawer") == 2
     w.close()

@@ -16,8 +16,11 @@ from pathlib import Path
 @dataclass
 class QuickstartPlan:
     # Tasks whose goal is an object the camera sees clearly (no few-pixel goal markers).
-    tasks: list[str] = field(default_factory=lambda: ["drawer-open", "button-press-topdown", "door-open", "drawer-close"])
-    cameras: list[str] = field(default_factory=lambda: ["corner2"])
+    tasks: list[str] = field(
+        default_factory=lambda: ["drawer-open", "drawer-close", "button-press-topdown", "handle-press"]
+    )
+    # topview moves ~0.55 px per cm of object displacement at 64 px, the most of Meta-World's cameras
+    cameras: list[str] = field(default_factory=lambda: ["topview"])
     image_size: int = 64
     episodes: int = 30
     steps: int = 6000
