@@ -55,6 +55,8 @@ def cmd_eval(a: argparse.Namespace) -> None:
 
         torch.set_num_threads(a.threads)
     policy = from_pretrained(a.policy, device=a.device)
+    if a.guidance_scale is not None:
+        policy.config.specialist.guidance_scale = a.guidance_scale
     tasks = resolve_tasks(a.env, a.tasks)
     info = evaluate(
         policy, env_name=a.env, tasks=tasks, episodes=a.episodes, out=a.out,
@@ -130,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--instructions", default=None, help="JSON file: task -> list of instructions")
     e.add_argument("--max-steps", type=int, default=None)
     e.add_argument("--videos", type=int, default=1, help="episodes per task to record")
+    e.add_argument("--guidance-scale", type=float, default=None, help="override the policy's guidance scale")
     e.add_argument("--device", default="cpu")
     e.add_argument("--threads", type=int, default=None)
     e.set_defaults(fn=cmd_eval)

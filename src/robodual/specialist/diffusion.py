@@ -12,6 +12,7 @@ from diffusers import DDIMScheduler
 
 from ..records import SpecialistCondition
 from .configuration import SpecialistConfig
+from . import fast as _fast
 from .modeling import EncodedCondition, SpecialistModel
 
 
@@ -76,6 +77,116 @@ def guided(cond_out: torch.Tensor, uncond_out: torch.Tensor, scale: float) -> to
     return uncond_out + scale * (cond_out - uncond_out)
 
 
+class DDIMSteps:
+    """`DDIMScheduler.step` for the deterministic (eta = 0) sampler, with the per-step
+    coefficients computed once per `set_timesteps` instead of once per call.
+
+    The coefficients are the same 0-d tensors, combined by the same operations in the same order
+    as in diffusers' `DDIMScheduler.step`, so results are bitwise identical (checked by
+    tests/test_bench.py). Configurations it does not reproduce (dynamic thresholding, a scheduler
+    other than DDIMScheduler) fall back to `scheduler.step`.
+    """
+
+    def __init__(self, scheduler: DDIMScheduler, num_inference_steps: int, device: torch.device | str | None = None):
+        scheduler.set_timesteps(num_inference_steps, device=device)
+        self.scheduler = scheduler
+        self.timesteps = scheduler.timesteps
+        c = scheduler.config
+        self.prediction_type = c.prediction_type
+        self.clip = float(c.clip_sample_range) if c.clip_sample else None
+        self.exact = (
+            type(scheduler) is DDIMScheduler
+            and not c.thresholding
+            and c.prediction_type in ("epsilon", "sample", "v_prediction")
+        )
+        self.coefs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        ratio = c.num_train_timesteps // scheduler.num_inference_steps
+        for t in self.timesteps.tolist():
+            prev = t - ratio
+            a_t = scheduler.alphas_cumprod[t]
+            a_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
+            b_t = 1 - a_t
+            # eta = 0: std_dev_t = 0, so the direction coefficient is (1 - a_prev - 0) ** 0.5
+            self.coefs.append((a_t ** (0.5), b_t ** (0.5), a_prev ** (0.5), (1 - a_prev) ** (0.5)))
+
+    def __len__(self) -> int:
+        return len(self.coefs)
+
+    def step(
+        self, i: int, model_output: torch.Tensor, sample: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """x_{t_i} -> x_{t_{i+1}} (the `prev_sample` of `scheduler.step(model_output, timesteps[i], sample)`)."""
+        if not self.exact:
+            return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator).prev_sample
+        sa, sb, sa_prev, dir_coef = self.coefs[i]
+        if self.prediction_type == "sample":
+            x0 = model_output
+            eps = (sample - sa * x0) / sb
+        elif self.prediction_type == "epsilon":
+            x0 = (sample - sb * model_output) / sa
+            eps = model_output
+        else:  # v_prediction
+            x0 = sa * sample - sb * model_output
+            eps = sa * model_output + sb * sample
+        if self.clip is not None:
+            x0 = x0.clamp(-self.clip, self.clip)
+        return sa_prev * x0 + dir_coef * eps
+
+
+def encode_for_sampling(
+    model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None = None
+) -> tuple[EncodedCondition, bool]:
+    """The per-control-step part of sampling: sensor encoders + resampler (run once, shared by
+    both guidance branches) and the condition / cross-attention keys and values.
+
+    Returns the encoded condition (2B rows with guidance: conditional first) and whether guidance
+    is used.
+    """
+    cfg = model.cfg
+    scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+    B, device = cond.batch_size, cond.proprio.device
+    sensor_tokens = model.encode_sensors(cond.images)
+    enc: EncodedCondition = model.encode_condition(cond, sensor_tokens=sensor_tokens)
+    use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
+    if use_cfg:
+        uncond = model.encode_condition(cond, guidance_drop(cfg, B, device), sensor_tokens=sensor_tokens)
+        enc = enc.repeat_for_guidance(uncond)
+    return enc, use_cfg
+
+
+def denoise_loop(
+    model: SpecialistModel,
+    scheduler: DDIMScheduler,
+    enc: EncodedCondition,
+    x: torch.Tensor,
+    *,
+    use_cfg: bool,
+    guidance_scale: float | None = None,
+    num_inference_steps: int | None = None,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The DDIM loop from the initial noise x (B, k_s, A) to the clean sample, given `enc`."""
+    cfg = model.cfg
+    scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+    device = x.device
+    steps = num_inference_steps or cfg.num_inference_steps
+    ddim = DDIMSteps(scheduler, steps, device=device)
+    repeats = 2 if use_cfg else 1
+    if _fast.supports(model):
+        run = _fast.FastDenoiser(model, enc, ddim.timesteps, repeats)
+    else:
+        def run(i: int, x: torch.Tensor) -> torch.Tensor:
+            inp = torch.cat([x] * repeats) if repeats > 1 else x
+            return model.denoise(inp, ddim.timesteps[i].expand(inp.shape[0]).to(device), enc)
+
+    for i in range(len(ddim)):
+        out = run(i, x)
+        if use_cfg:
+            out = guided(*out.chunk(2), scale)
+        x = ddim.step(i, out, x, generator)
+    return x
+
+
 @torch.no_grad()
 def sample(
     model: SpecialistModel,
@@ -90,26 +201,21 @@ def sample(
     """Sample a normalised action chunk (B, k_s, A).
 
     The condition is encoded once (sensor tokens and the cross-attention keys/values are shared
-    by every denoising step); with guidance both branches run as one batch of 2B.
+    by every denoising step); with guidance both branches run as one batch of 2B. The denoiser
+    runs through `specialist.fast.FastDenoiser` (same function, fewer ops) when the model
+    supports it, and the DDIM update through `DDIMSteps` (bitwise equal to `scheduler.step`).
     """
     cfg = model.cfg
-    scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-    B, device = cond.batch_size, cond.proprio.device
-    sensor_tokens = model.encode_sensors(cond.images)
-    enc: EncodedCondition = model.encode_condition(cond, sensor_tokens=sensor_tokens)
-    use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
-    if use_cfg:
-        uncond = model.encode_condition(cond, guidance_drop(cfg, B, device), sensor_tokens=sensor_tokens)
-        enc = enc.repeat_for_guidance(uncond)
-    dtype = enc.cond_vec.dtype
-    x = noise if noise is not None else torch.randn(
-        B, cfg.chunk_size, cfg.action_dim, generator=generator, device=device, dtype=dtype
-    )
-    scheduler.set_timesteps(num_inference_steps or cfg.num_inference_steps, device=device)
-    for t in scheduler.timesteps:
-        inp = torch.cat([x, x]) if use_cfg else x
-        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
-        if use_cfg:
-            out = guided(*out.chunk(2), scale)
-        x = scheduler.step(out, t, x, generator=generator).prev_sample
-    return x
+    with torch.inference_mode():
+        enc, use_cfg = encode_for_sampling(model, cond, guidance_scale)
+        dtype = enc.cond_vec.dtype
+        B, device = cond.batch_size, cond.proprio.device
+        x = noise if noise is not None else torch.randn(
+            B, cfg.chunk_size, cfg.action_dim, generator=generator, device=device, dtype=dtype
+        )
+        x = denoise_loop(
+            model, scheduler, enc, x, use_cfg=use_cfg, guidance_scale=guidance_scale,
+            num_inference_steps=num_inference_steps, generator=generator,
+        )
+    # a normal tensor (not an inference tensor), so callers may modify it in place
+    return x.clone()

@@ -2,11 +2,31 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+# Inference fast paths: `specialist.fast.FastDenoiser` in the sampling loop and the inference
+# forwards of the ViT encoder and perceiver resampler (used when autograd is off). They compute
+# the same functions as the module code with the same parameters. Switch them off with
+# ROBODUAL_FAST_INFERENCE=0, by setting this to False, or inside `reference_inference()`.
+FAST_INFERENCE = os.environ.get("ROBODUAL_FAST_INFERENCE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+@contextlib.contextmanager
+def reference_inference() -> Iterator[None]:
+    """Run the plain module code (no inference fast paths) inside this block, e.g. for baselines."""
+    global FAST_INFERENCE
+    old, FAST_INFERENCE = FAST_INFERENCE, False
+    try:
+        yield
+    finally:
+        FAST_INFERENCE = old
 
 
 class RotaryEmbedding(nn.Module):

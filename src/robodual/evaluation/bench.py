@@ -1,0 +1,223 @@
+"""Latency of one specialist control step on this machine.
+
+One control step is what `SpecialistPolicy.predict_chunk` does after `build_condition`: uint8
+camera images -> float, the sensor encoders (ViT) + perceiver resamplers, the condition tokens and
+cross-attention keys/values for both guidance branches, then the DDIM steps (5 in the paper) with
+classifier-free guidance run as one 2B batch, and un-normalisation. `bench_specialist` times the
+whole step and, separately, its two halves (observation encoding vs. denoising loop), all in one
+process and interleaved, so the numbers are comparable with each other even on a busy machine.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..data.stats import NormStats
+from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
+from ..specialist import diffusion as _diffusion
+from ..specialist.configuration import preset as make_preset
+from ..specialist.layers import reference_inference
+
+ACTION_DIM = 7
+PROPRIO_DIM = 8
+LATENT_DIM = 384
+LATENT_TOKENS = 16
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def _cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _stats(dim: int) -> NormStats:
+    z = np.zeros(dim)
+    return NormStats(mean=z, std=z + 1, min=z - 1, max=z + 1)
+
+
+def build_policy(preset: str, *, image_size: int | None = None, cameras: int = 1, seed: int = 0) -> SpecialistPolicy:
+    """A randomly initialised policy for the preset (action_dim 7, proprio_dim 8, latent_dim 384)."""
+    if cameras < 1:
+        raise ValueError(f"cameras must be >= 1, got {cameras}")
+    names = ["observation.images.rgb"] if cameras == 1 else [f"observation.images.cam{i}" for i in range(cameras)]
+    cfg = make_preset(preset, sensor_names=names, action_dim=ACTION_DIM, proprio_dim=PROPRIO_DIM, latent_dim=LATENT_DIM)
+    if image_size is not None:
+        for s in cfg.sensors:
+            s.image_size = image_size
+        cfg.validate()
+    torch.manual_seed(seed)
+    stats = {"action": _stats(ACTION_DIM), "observation.state": _stats(PROPRIO_DIM)}
+    return SpecialistPolicy(SpecialistPolicyConfig(specialist=cfg), stats).eval()
+
+
+def _timeit(fn: Callable[[], Any]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _p(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q))
+
+
+def bench_specialist(
+    preset: str,
+    *,
+    image_size: int | None = None,
+    cameras: int = 1,
+    threads: int | None = None,
+    repeats: int = 50,
+    warmup: int = 5,
+    dtype: str = "float32",
+    baseline: bool = False,
+) -> dict:
+    """Median latency (ms) of one specialist control step at batch 1, and where it goes.
+
+    preset: "paper" (Table 5) or "cpu". image_size overrides every sensor's resolution; cameras
+    is the number of RGB views (each with its own encoder). threads sets torch's intra-op threads
+    for the run (restored afterwards). dtype "bfloat16" converts the model and the condition to
+    bf16 (not the paper's precision; see `bf16_max_abs_err`). baseline=True also times the plain
+    module code (no inference fast paths, diffusers' `DDIMScheduler.step`) in the same process.
+
+    Returned keys: step_ms (median) / step_ms_p90 of the whole control step; encode_ms (uint8 ->
+    float, sensor encoders + resamplers, condition tokens and cross-attention K/V of both
+    branches) of which sensor_ms is the image part; denoise_ms (the DDIM loop with guidance);
+    plus the configuration, parameter counts and environment.
+    """
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+    if repeats < 1 or warmup < 0:
+        raise ValueError("need repeats >= 1 and warmup >= 0")
+    old_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _bench(preset, image_size, cameras, repeats, warmup, _DTYPES[dtype], baseline)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dict:
+    policy = build_policy(preset, image_size=image_size, cameras=cameras)
+    model, cfg = policy.model, policy.config.specialist
+    parts = model.parameter_breakdown()
+    if dtype != torch.float32:
+        model.to(dtype)
+    sizes = [s.image_size for s in cfg.sensors]
+    g = torch.Generator().manual_seed(0)
+    images = {
+        s.name: torch.randint(0, 256, (1, s.image_size, s.image_size, s.channels), dtype=torch.uint8, generator=g)
+        for s in cfg.sensors
+    }
+    state = torch.randn(1, PROPRIO_DIM, generator=g)
+    latents = torch.randn(1, LATENT_TOKENS, LATENT_DIM, generator=g)
+    latents_mask = torch.ones(1, LATENT_TOKENS, dtype=torch.bool)
+    noise_gen = torch.Generator().manual_seed(1)
+
+    def condition():
+        cond = policy.build_condition(state, images)  # uint8 -> float images, normalised proprio
+        cond.latents, cond.latents_mask = latents, latents_mask
+        return cond.to("cpu", dtype) if dtype != torch.float32 else cond
+
+    def step():  # == SpecialistPolicy.predict_chunk(build_condition(...))
+        return policy.predict_chunk(condition(), generator=noise_gen)
+
+    def encode():
+        with torch.inference_mode():
+            return _diffusion.encode_for_sampling(model, condition())
+
+    def sensors():
+        with torch.inference_mode():
+            return model.encode_sensors(condition().images)
+
+    with torch.inference_mode():
+        enc, use_cfg = encode()
+        x0 = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=g).to(dtype)
+
+    def denoise():
+        with torch.inference_mode():
+            return _diffusion.denoise_loop(model, policy.scheduler, enc, x0, use_cfg=use_cfg)
+
+    def reference_step():
+        with reference_inference():
+            cond = condition()
+            return policy.stats["action"].unnormalize(_reference_sample(model, policy.scheduler, cond, noise_gen).float())
+
+    fns = {"step": step, "encode": encode, "sensor": sensors, "denoise": denoise}
+    if baseline:
+        fns["baseline_step"] = reference_step
+    for _ in range(warmup):
+        for f in fns.values():
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):  # interleaved, so that load from other processes hits all parts alike
+        for k, f in fns.items():
+            times[k].append(_timeit(f))
+
+    out: dict[str, Any] = {
+        "preset": preset,
+        "trainable_params": int(parts["trainable"]),
+        "params_breakdown": {k: int(v) for k, v in parts.items()},
+        "step_ms": statistics.median(times["step"]),
+        "step_ms_p90": _p(times["step"], 90),
+        "step_ms_min": min(times["step"]),
+        "encode_ms": statistics.median(times["encode"]),
+        "sensor_ms": statistics.median(times["sensor"]),
+        "denoise_ms": statistics.median(times["denoise"]),
+        "denoise_ms_per_step": statistics.median(times["denoise"]) / cfg.num_inference_steps,
+        "denoise_steps": cfg.num_inference_steps,
+        "guidance": {
+            "scale": cfg.guidance_scale,
+            "conditions": list(cfg.guided_conditions),
+            "batched_branches": 2 if use_cfg else 1,
+        },
+        "image_size": sizes[0] if len(set(sizes)) == 1 else sizes,
+        "cameras": len(cfg.sensors),
+        "threads": torch.get_num_threads(),
+        "dtype": str(dtype).replace("torch.", ""),
+        "repeats": repeats,
+        "warmup": warmup,
+        "torch_version": torch.__version__,
+        "device": "cpu",
+        "cpu": _cpu_name(),
+    }
+    if baseline:
+        b = statistics.median(times["baseline_step"])
+        out["baseline_step_ms"] = b
+        out["speedup_vs_baseline"] = b / out["step_ms"]
+    return out
+
+
+@torch.no_grad()
+def _reference_sample(model, scheduler, cond, generator) -> torch.Tensor:
+    """The sampling loop as written before the inference fast paths (plain module code and
+    diffusers' DDIMScheduler.step); only for baseline timings."""
+    cfg = model.cfg
+    scale = cfg.guidance_scale
+    B, device = cond.batch_size, cond.proprio.device
+    sensor_tokens = model.encode_sensors(cond.images)
+    enc = model.encode_condition(cond, sensor_tokens=sensor_tokens)
+    use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
+    if use_cfg:
+        uncond = model.encode_condition(cond, _diffusion.guidance_drop(cfg, B, device), sensor_tokens=sensor_tokens)
+        enc = enc.repeat_for_guidance(uncond)
+    x = torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=generator, device=device, dtype=enc.cond_vec.dtype)
+    scheduler.set_timesteps(cfg.num_inference_steps, device=device)
+    for t in scheduler.timesteps:
+        inp = torch.cat([x, x]) if use_cfg else x
+        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
+        if use_cfg:
+            out = _diffusion.guided(*out.chunk(2), scale)
+        x = scheduler.step(out, t, x, generator=generator).prev_sample
+    return x

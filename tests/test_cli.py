@@ -1,0 +1,45 @@
+import json
+
+import pytest
+
+from robodual.cli.main import main
+from robodual.data.lerobot_format import LeRobotDataset
+
+
+def test_collect_train_eval_end_to_end(tmp_path, capsys):
+    ds, run, ev = tmp_path / "ds", tmp_path / "run", tmp_path / "eval"
+    assert main(["collect", "--env", "metaworld", "--tasks", "handle-press", "--episodes", "2",
+                 "--image-size", "32", "--cameras", "topview", "--out", str(ds)]) == 0
+    d = LeRobotDataset(ds)
+    assert d.num_episodes == 2 and d.image_keys == ["observation.images.topview"]
+    assert d.info["codebase_version"] == "v3.0"
+
+    assert main(["train", "specialist", "--dataset", str(ds), "--preset", "cpu", "--steps", "3",
+                 "--batch-size", "4", "--out", str(run), "--logger", "none",
+                 "--set", '{"layers": 1, "width": 32, "heads": 2}']) == 0
+    assert main(["eval", "--policy", str(run), "--env", "metaworld", "--tasks", "handle-press",
+                 "--episodes", "1", "--max-steps", "5", "--out", str(ev)]) == 0
+    info = json.loads((ev / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert set(info["per_task"]) == {"handle-press"}
+    assert 0.0 <= info["per_task"]["handle-press"]["pc_success"] <= 100.0
+    video = ev / info["per_task"]["handle-press"]["video_paths"][0]
+    assert video.is_file() and video.stat().st_size > 0
+    # evaluation defaults to seeds that collection did not use
+    assert info["per_episode"][0]["seed"] not in d.read_extra("robodual_collection")["per_task"]["handle-press"]["seeds"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["collect", "--tasks", "fly-to-moon", "--episodes", "1", "--out", "X"], "fly-to-moon"),
+        (["collect", "--env", "gazebo", "--tasks", "a", "--episodes", "1", "--out", "X"], "unknown env"),
+        (["eval", "--policy", "MISSING", "--tasks", "handle-press", "--out", "X"], "neither a policy directory"),
+        (["train", "specialist", "--dataset", "MISSING", "--out", "X", "--steps", "1"], "MISSING"),
+    ],
+)
+def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("robodual: error:") and message in err[0]
