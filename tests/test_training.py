@@ -123,3 +123,21 @@ def test_bad_inputs_give_clear_errors(dataset, tmp_path):
         from_pretrained(bad)
     with pytest.raises(FileNotFoundError, match="neither a policy directory"):
         from_pretrained(tmp_path / "missing")
+
+
+def test_corrupt_or_mismatched_checkpoint_is_a_clear_error(dataset, tmp_path):
+    ts.train_specialist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
+    pdir = latest_checkpoint(tmp_path / "run") / "pretrained_model"
+    weights_file = pdir / "model.safetensors"
+    good = weights_file.read_bytes()
+    weights_file.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="corrupt weights"):
+        from_pretrained(pdir)
+    weights_file.write_bytes(good)
+    import json
+
+    c = json.loads((pdir / "config.json").read_text())
+    c["specialist"]["action_dim"] = 7
+    (pdir / "config.json").write_text(json.dumps(c))
+    with pytest.raises(ValueError, match="does not match its config"):
+        from_pretrained(pdir)

@@ -23,13 +23,14 @@ class QuickstartPlan:
     cameras: list[str] = field(default_factory=lambda: ["topview"])
     image_size: int = 64
     episodes: int = 30
-    steps: int = 6000
+    steps: int = 3000
     batch_size: int = 64
+    lr: float = 3e-4  # the paper's 1e-4 is for long GPU runs; a short CPU run learns faster at 3e-4
     eval_episodes: int = 10
     eval_max_steps: int = 300
 
 
-FAST = QuickstartPlan(tasks=["drawer-close"], episodes=2, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30)
+FAST = QuickstartPlan(tasks=["handle-press"], episodes=2, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30)
 
 
 def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False) -> dict:
@@ -59,7 +60,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     print(f"[2/3] training the cpu-preset specialist for {plan.steps} steps -> {run}")
     t1 = time.perf_counter()
     tc = TrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
-                     save_every=max(1, plan.steps // 4))
+                     lr=plan.lr, save_every=max(1, plan.steps // 6))
     train_specialist(tc, resume=(run / "train_config.json").exists())
     times["train_s"] = time.perf_counter() - t1
 

@@ -69,6 +69,15 @@ def policy_cameras(policy) -> list[str]:
     return cams
 
 
+def check_compatible(policy, env) -> None:
+    """The policy's action and proprio dimensions must be the environment's."""
+    spec = policy.config.specialist
+    if spec.action_dim != env.action_dim:
+        raise ValueError(f"policy action_dim is {spec.action_dim} but {env.task} has action_dim {env.action_dim}")
+    if spec.proprio_dim != env.proprio_dim:
+        raise ValueError(f"policy proprio_dim is {spec.proprio_dim} but {env.task} has proprio_dim {env.proprio_dim}")
+
+
 def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record: bool) -> tuple[EpisodeResult, list]:
     policy.reset()
     obs = env.reset(seed=seed)
@@ -118,6 +127,7 @@ def evaluate(
     for task in tasks:
         env = make_env(env_name, task, seed=seeds[0], cameras=cams, image_size=size)
         try:
+            check_compatible(policy, env)
             texts = (instructions or {}).get(task) or [env.instruction]
             limit = max_steps or env.max_episode_steps
             for i in range(episodes):
