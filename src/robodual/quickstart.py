@@ -26,6 +26,10 @@ class QuickstartPlan:
     steps: int = 3000
     batch_size: int = 64
     lr: float = 3e-4  # the paper's 1e-4 is for long GPU runs; a short CPU run learns faster at 3e-4
+    # Measured on this plan (3000 steps, 10 unseen seeds per task): scale 1 (no guidance) 82.5%,
+    # the paper's scale 3 60%. Without a generalist the guided conditions are only the
+    # instruction and proprio, and extrapolating away from them hurts.
+    guidance_scale: float = 1.0
     eval_episodes: int = 10
     eval_max_steps: int = 300
 
@@ -60,7 +64,8 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     print(f"[2/3] training the cpu-preset specialist for {plan.steps} steps -> {run}")
     t1 = time.perf_counter()
     tc = TrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
-                     lr=plan.lr, save_every=max(1, plan.steps // 6))
+                     lr=plan.lr, save_every=max(1, plan.steps // 6),
+                     overrides={"guidance_scale": plan.guidance_scale})
     train_specialist(tc, resume=(run / "train_config.json").exists())
     times["train_s"] = time.perf_counter() - t1
 

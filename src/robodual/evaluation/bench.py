@@ -10,6 +10,7 @@ process and interleaved, so the numbers are comparable with each other even on a
 
 from __future__ import annotations
 
+import copy
 import platform
 import statistics
 import time
@@ -20,6 +21,7 @@ import torch
 
 from ..data.stats import NormStats
 from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
+from ..records import SpecialistCondition
 from ..specialist import diffusion as _diffusion
 from ..specialist.configuration import preset as make_preset
 from ..specialist.layers import reference_inference
@@ -28,7 +30,9 @@ ACTION_DIM = 7
 PROPRIO_DIM = 8
 LATENT_DIM = 384
 LATENT_TOKENS = 16
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+# "bfloat16": the whole model and the condition in bf16; "bfloat16-sensors": only the sensor
+# encoders + resamplers (the bulk of the FLOPs at batch 1) in bf16, the DiT in float32.
+DTYPES = ("float32", "bfloat16", "bfloat16-sensors")
 
 
 def _cpu_name() -> str:
@@ -87,7 +91,8 @@ def bench_specialist(
     preset: "paper" (Table 5) or "cpu". image_size overrides every sensor's resolution; cameras
     is the number of RGB views (each with its own encoder). threads sets torch's intra-op threads
     for the run (restored afterwards). dtype "bfloat16" converts the model and the condition to
-    bf16 (not the paper's precision; see `bf16_max_abs_err`). baseline=True also times the plain
+    bf16, "bfloat16-sensors" only the sensor encoders + resamplers (neither is the paper's
+    precision: `precision_check` reports the deviation of sampled chunks from float32). baseline=True also times the plain
     module code (no inference fast paths, diffusers' `DDIMScheduler.step`) in the same process.
 
     Returned keys: step_ms (median) / step_ms_p90 of the whole control step; encode_ms (uint8 ->
@@ -95,15 +100,15 @@ def bench_specialist(
     branches) of which sensor_ms is the image part; denoise_ms (the DDIM loop with guidance);
     plus the configuration, parameter counts and environment.
     """
-    if dtype not in _DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     if repeats < 1 or warmup < 0:
         raise ValueError("need repeats >= 1 and warmup >= 0")
     old_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _bench(preset, image_size, cameras, repeats, warmup, _DTYPES[dtype], baseline)
+        return _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline)
     finally:
         torch.set_num_threads(old_threads)
 
@@ -112,8 +117,9 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
     policy = build_policy(preset, image_size=image_size, cameras=cameras)
     model, cfg = policy.model, policy.config.specialist
     parts = model.parameter_breakdown()
-    if dtype != torch.float32:
-        model.to(dtype)
+    precision = _precision_check(policy, dtype) if dtype != "float32" else None
+    _convert(model, dtype)
+    cond_dtype = torch.bfloat16 if dtype == "bfloat16" else torch.float32
     sizes = [s.image_size for s in cfg.sensors]
     g = torch.Generator().manual_seed(0)
     images = {
@@ -128,7 +134,7 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
     def condition():
         cond = policy.build_condition(state, images)  # uint8 -> float images, normalised proprio
         cond.latents, cond.latents_mask = latents, latents_mask
-        return cond.to("cpu", dtype) if dtype != torch.float32 else cond
+        return cond.to("cpu", cond_dtype) if cond_dtype != torch.float32 else cond
 
     def step():  # == SpecialistPolicy.predict_chunk(build_condition(...))
         return policy.predict_chunk(condition(), generator=noise_gen)
@@ -143,7 +149,7 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
 
     with torch.inference_mode():
         enc, use_cfg = encode()
-        x0 = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=g).to(dtype)
+        x0 = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=g).to(enc.cond_vec.dtype)
 
     def denoise():
         with torch.inference_mode():
@@ -185,18 +191,53 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
         "image_size": sizes[0] if len(set(sizes)) == 1 else sizes,
         "cameras": len(cfg.sensors),
         "threads": torch.get_num_threads(),
-        "dtype": str(dtype).replace("torch.", ""),
+        "dtype": dtype,
         "repeats": repeats,
         "warmup": warmup,
         "torch_version": torch.__version__,
         "device": "cpu",
         "cpu": _cpu_name(),
     }
+    if precision is not None:
+        out["precision_check"] = precision
     if baseline:
         b = statistics.median(times["baseline_step"])
         out["baseline_step_ms"] = b
         out["speedup_vs_baseline"] = b / out["step_ms"]
     return out
+
+
+def _convert(model: torch.nn.Module, dtype: str) -> None:
+    if dtype == "bfloat16":
+        model.to(torch.bfloat16)
+    elif dtype == "bfloat16-sensors":
+        model.sensors.to(torch.bfloat16)
+
+
+def _precision_check(policy: SpecialistPolicy, dtype: str, seed: int = 0) -> dict:
+    """Max |difference| of sampled (normalised, in [-1, 1]) action chunks between float32 and
+    `dtype`, with the same noise, on a copy of the model whose weights are perturbed so that every
+    adaLN-Zero branch is open (a fresh model's output does not depend on its input at all)."""
+    ref = copy.deepcopy(policy.model)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in ref.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.02)
+    low = copy.deepcopy(ref)
+    _convert(low, dtype)
+    cfg = ref.cfg
+    cond = SpecialistCondition(
+        proprio=torch.randn(4, PROPRIO_DIM, generator=g),
+        images={s.name: torch.rand(4, s.channels, s.image_size, s.image_size, generator=g) for s in cfg.sensors},
+        latents=torch.randn(4, LATENT_TOKENS, LATENT_DIM, generator=g),
+        latents_mask=torch.ones(4, LATENT_TOKENS, dtype=torch.bool),
+    )
+    noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=g)
+    a = _diffusion.sample(ref, policy.scheduler, cond, noise=noise)
+    lc = cond.to("cpu", torch.bfloat16) if dtype == "bfloat16" else cond
+    b = _diffusion.sample(low, policy.scheduler, lc, noise=noise.to(lc.proprio.dtype))
+    err = (a.float() - b.float()).abs()
+    return {"max_abs_err": float(err.max()), "mean_abs_err": float(err.mean()), "samples": 4}
 
 
 @torch.no_grad()

@@ -7,6 +7,8 @@ written for noise prediction, and both are supported through `prediction_type`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from diffusers import DDIMScheduler
 
@@ -100,6 +102,9 @@ class DDIMSteps:
             and c.prediction_type in ("epsilon", "sample", "v_prediction")
         )
         self.coefs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        self._n = len(self.timesteps)
+        if not self.exact:
+            return
         ratio = c.num_train_timesteps // scheduler.num_inference_steps
         for t in self.timesteps.tolist():
             prev = t - ratio
@@ -110,7 +115,7 @@ class DDIMSteps:
             self.coefs.append((a_t ** (0.5), b_t ** (0.5), a_prev ** (0.5), (1 - a_prev) ** (0.5)))
 
     def __len__(self) -> int:
-        return len(self.coefs)
+        return self._n
 
     def step(
         self, i: int, model_output: torch.Tensor, sample: torch.Tensor, generator: torch.Generator | None = None
@@ -146,12 +151,27 @@ def encode_for_sampling(
     scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
     B, device = cond.batch_size, cond.proprio.device
     sensor_tokens = model.encode_sensors(cond.images)
-    enc: EncodedCondition = model.encode_condition(cond, sensor_tokens=sensor_tokens)
     use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
-    if use_cfg:
-        uncond = model.encode_condition(cond, guidance_drop(cfg, B, device), sensor_tokens=sensor_tokens)
-        enc = enc.repeat_for_guidance(uncond)
+    if not use_cfg:
+        return model.encode_condition(cond, sensor_tokens=sensor_tokens), use_cfg
+    # Both branches in one call: the condition stacked twice with the guided conditions dropped
+    # for the second copy only. Same rows as enc.repeat_for_guidance(uncond) (the drop is per
+    # sample), but the condition projections and every block's context keys/values run once.
+    drop = {k: torch.cat([torch.zeros_like(v), v]) for k, v in guidance_drop(cfg, B, device).items()}
+    sensor_tokens = None if sensor_tokens is None else torch.cat([sensor_tokens, sensor_tokens])
+    enc = model.encode_condition(_stack_twice(cond), drop, sensor_tokens=sensor_tokens)
     return enc, use_cfg
+
+
+def _stack_twice(cond: SpecialistCondition) -> SpecialistCondition:
+    def twice(v):
+        if isinstance(v, torch.Tensor):
+            return torch.cat([v, v])
+        if isinstance(v, dict):
+            return {k: twice(x) for k, x in v.items()}
+        return v
+
+    return dataclasses.replace(cond, **{f.name: twice(getattr(cond, f.name)) for f in dataclasses.fields(cond)})
 
 
 def denoise_loop(

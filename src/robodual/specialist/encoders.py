@@ -41,6 +41,7 @@ class ViTEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images: (B, C, H, W) in [0, 1] -> tokens (B, N, width)."""
+        images = images.to(self.patch.weight.dtype)  # e.g. float images into a bf16 encoder
         if _layers.FAST_INFERENCE and not torch.is_grad_enabled() and self._fast_ok(images):
             return self._forward_inference(images)
         x = (images - self.mean) / self.std
