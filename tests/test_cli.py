@@ -43,3 +43,11 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys, monkeypatc
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("robodual: error:") and message in err[0]
+
+
+def test_quickstart_fast_smoke(tmp_path):
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--fast", "--out", str(out)]) == 0
+    summary = json.loads((out / "quickstart_summary.json").read_text())
+    assert set(summary["per_task_pc_success"]) == {"handle-press"}
+    assert (out / "eval" / "eval_info.json").is_file()

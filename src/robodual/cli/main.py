@@ -75,7 +75,7 @@ def cmd_bench_specialist(a: argparse.Namespace) -> None:
 
 
 def cmd_quickstart(a: argparse.Namespace) -> None:
-    from ..evaluation.quickstart import run_quickstart
+    from ..quickstart import run_quickstart
 
     run_quickstart(a.out, threads=a.threads, fast=a.fast)
 
