@@ -1,0 +1,1 @@
+"""The generalist: an autoregressive VLA whose actions are tokens (OpenVLA's scheme)."""
