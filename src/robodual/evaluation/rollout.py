@@ -70,12 +70,11 @@ def policy_cameras(policy) -> list[str]:
 
 
 def check_compatible(policy, env) -> None:
-    """The policy's action and proprio dimensions must be the environment's."""
-    spec = policy.config.specialist
-    if spec.action_dim != env.action_dim:
-        raise ValueError(f"policy action_dim is {spec.action_dim} but {env.task} has action_dim {env.action_dim}")
-    if spec.proprio_dim != env.proprio_dim:
-        raise ValueError(f"policy proprio_dim is {spec.proprio_dim} but {env.task} has proprio_dim {env.proprio_dim}")
+    """The policy's action and proprio (when it uses any) dimensions must be the environment's."""
+    if policy.action_dim != env.action_dim:
+        raise ValueError(f"policy action_dim is {policy.action_dim} but {env.task} has action_dim {env.action_dim}")
+    if policy.proprio_dim is not None and policy.proprio_dim != env.proprio_dim:
+        raise ValueError(f"policy proprio_dim is {policy.proprio_dim} but {env.task} has proprio_dim {env.proprio_dim}")
 
 
 def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record: bool) -> tuple[EpisodeResult, list]:
@@ -120,7 +119,7 @@ def evaluate(
     if len(seeds) < episodes:
         raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
     cams = policy_cameras(policy)
-    size = image_size or policy.config.extra.get("image_size") or policy.config.specialist.sensors[0].image_size
+    size = image_size or policy.image_size
     results: list[EpisodeResult] = []
     t0 = time.perf_counter()
     bar = tqdm(total=episodes * len(tasks), desc="eval", disable=not progress, dynamic_ncols=True)

@@ -59,4 +59,8 @@ def from_pretrained(path: str | Path, device: str = "cpu"):
         from .specialist_policy import SpecialistPolicy
 
         return SpecialistPolicy.from_pretrained(path, device=device)
+    if kind == "generalist":
+        from .generalist_policy import GeneralistPolicy
+
+        return GeneralistPolicy.from_pretrained(path, device=device)
     raise ValueError(f"unknown policy_type {kind!r} in {resolve_policy_dir(path) / CONFIG_NAME}")

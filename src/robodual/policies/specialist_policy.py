@@ -94,6 +94,19 @@ class SpecialistPolicy(nn.Module):
         return self.config.image_keys
 
     @property
+    def action_dim(self) -> int:
+        return self.config.specialist.action_dim
+
+    @property
+    def proprio_dim(self) -> int | None:
+        return self.config.specialist.proprio_dim
+
+    @property
+    def image_size(self) -> int:
+        """Camera image size the policy was trained on (what the simulator should render)."""
+        return int(self.config.extra.get("image_size") or self.config.specialist.sensors[0].image_size)
+
+    @property
     def device(self) -> torch.device:
         return self.model.register.device
 

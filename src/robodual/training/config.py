@@ -31,6 +31,11 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     mixed_precision: str = "auto"  # auto (bf16 on CUDA) | bf16 | no
     overrides: dict = field(default_factory=dict)  # SpecialistConfig fields, e.g. {"guidance_scale": 1.0}
+    # generalist training (train_generalist); overrides then holds GeneralistConfig fields
+    backend: str = "tiny"  # tiny | hf
+    model_path: str | None = None  # hf backend: a local model directory
+    lora_rank: int | None = None  # hf backend: None = the config's default (the paper's 32)
+    chunk_size: int | None = None  # k_g; None = the GeneralistConfig default
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"):

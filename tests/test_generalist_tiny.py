@@ -1,0 +1,231 @@
+"""The tiny generalist backend, its training loop and the generalist-only policy."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from helpers import CAM, write_synthetic_dataset
+from robodual.data.lerobot_format import LeRobotDataset
+from robodual.data.sampler import ChunkSampler
+from robodual.data.stats import NormStats
+from robodual.evaluation.rollout import check_compatible
+from robodual.generalist.action_tokenizer import ActionTokenizer
+from robodual.generalist.configuration import GeneralistConfig
+from robodual.generalist.tiny import BOS_ID, N_SPECIAL, SEP_ID, TinyGeneralist
+from robodual.policies import from_pretrained
+from robodual.policies.generalist_policy import GeneralistPolicy
+from robodual.policies.specialist_policy import images_to_tensor
+from robodual.training import train_generalist as tg
+from robodual.training.checkpoint import latest_checkpoint
+from robodual.training.config import TrainConfig
+
+TINY = {"width": 32, "layers": 2, "heads": 2, "vision_layers": 1, "text_max_tokens": 8}
+
+
+def tiny_config(**kw) -> GeneralistConfig:
+    d = dict(action_dim=4, chunk_size=3, image_keys=[CAM], image_size=16, patch_size=8, **TINY)
+    d.update(kw)
+    return GeneralistConfig(**d)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("gds") / "ds")
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return TinyGeneralist(tiny_config()).eval()
+
+
+def images(b=2, seed=0):
+    return {CAM: np.random.default_rng(seed).integers(0, 256, (b, 16, 16, 3), dtype=np.uint8)}
+
+
+def cfg(dataset, out, steps=6, **kw):
+    return TrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2, logger="none",
+                       random_shift=1, chunk_size=3, overrides=dict(TINY), **kw)
+
+
+# --- tokens -----------------------------------------------------------------------------------
+def test_action_tokenizer_round_trip():
+    tok = ActionTokenizer(N_SPECIAL + 256, 256)
+    assert tok.first_id == N_SPECIAL and len({BOS_ID, SEP_ID, 0}) == N_SPECIAL
+    x = torch.linspace(-1, 1, 1001)
+    ids = tok.encode(x)
+    assert bool(tok.is_action(ids).all()) and ids.min() == N_SPECIAL and ids.max() == N_SPECIAL + 255
+    assert (tok.decode(ids) - x).abs().max() <= 1.0 / 256 + 1e-6  # within half a bin (width 2/256)
+    assert torch.equal(tok.encode(tok.centers), torch.arange(256) + N_SPECIAL)  # centres are fixed points
+    assert torch.equal(tok.decode(tok.encode(tok.centers)), tok.centers)
+    assert torch.equal(tok.bins(torch.tensor([-5.0, 5.0])), torch.tensor([0, 255]))  # clipped
+    with pytest.raises(ValueError, match="outside the action-token range"):
+        tok.decode(torch.tensor([SEP_ID]))
+    with pytest.raises(ValueError, match="too small"):
+        ActionTokenizer(256, 256)
+
+
+def test_target_layout_and_masks(model):
+    acts = torch.zeros(1, 3, 4)
+    ids, lm = model.target_tokens(acts, torch.tensor([[True, True, False]]))
+    assert ids.shape == (1, model.decode_len) == (1, 3 * 5 - 1)
+    assert ids[0, 4] == SEP_ID and ids[0, 9] == SEP_ID and bool(model.tokenizer.is_action(ids[0, :4]).all())
+    # step 2 is padding: its tokens and the separator announcing it are masked
+    assert lm[0].tolist() == [True] * 5 + [True] * 4 + [False] + [False] * 4
+
+
+# --- the model --------------------------------------------------------------------------------
+def test_generate_shapes_ids_and_latents(model):
+    out = model.generate(images(), ["push the block", "open the drawer"])
+    k, A = model.config.chunk_size, model.config.action_dim
+    assert out.actions.shape == (2, k, A) and out.actions.abs().max() <= 1
+    ids = model.last_token_ids
+    sep = model.separator_positions()
+    assert ids.shape == (2, model.decode_len) and bool((ids[:, sep] == SEP_ID).all())
+    assert bool(model.tokenizer.is_action(ids[:, ~sep]).all())
+    assert torch.equal(out.actions, model.tokenizer.decode(ids[:, ~sep]).view(2, k, A))
+    L = model.n_image_tokens + model.config.text_max_tokens + k * A
+    assert out.latents.shape == (2, L, model.latent_dim) and out.latents_mask.shape == (2, L)
+    assert out.latents_mask.dtype == torch.bool
+    assert bool(out.latents_mask[:, : model.n_image_tokens].all()) and bool(out.latents_mask[:, -k * A:].all())
+    assert not bool(out.latents_mask.all())  # text padding is masked
+    # the key/value cache decodes exactly what recomputing the whole sequence does
+    ref = model.generate(images(), ["push the block", "open the drawer"], use_cache=False)
+    assert torch.equal(out.actions, ref.actions)
+    torch.testing.assert_close(out.latents, ref.latents, rtol=1e-4, atol=1e-5)
+
+
+def test_latent_layer_selects_a_hidden_state():
+    torch.manual_seed(0)
+    a = TinyGeneralist(tiny_config(latent_layer=-1)).eval()
+    b = TinyGeneralist(tiny_config(latent_layer=1)).eval()
+    b.load_state_dict(a.state_dict())
+    oa, ob = a.generate(images(1), ["push the block"]), b.generate(images(1), ["push the block"])
+    assert torch.equal(oa.actions, ob.actions) and not torch.allclose(oa.latents, ob.latents)
+    with pytest.raises(ValueError, match="latent_layer"):
+        tiny_config(latent_layer=5).validate()
+
+
+def test_training_steps_reduce_the_loss(dataset):
+    torch.manual_seed(0)
+    ds = LeRobotDataset(dataset)
+    stats = NormStats.from_stats(ds.stats["action"])
+    m = TinyGeneralist(tiny_config()).train()
+    b = ChunkSampler(ds.load_columns([CAM, "observation.state", "action", "episode_index", "task_index"]),
+                     image_keys=[CAM], chunk_size=3).sample(16, np.random.default_rng(0))
+    imgs = {CAM: images_to_tensor(b[CAM], 16, torch.device("cpu"))}
+    acts, mask = stats.normalize(torch.as_tensor(b["actions"])), torch.as_tensor(b["action_mask"])
+    texts = [ds.tasks[i] for i in b["task_index"]]
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    first = m.compute_loss(imgs, texts, acts, mask).item()
+    for _ in range(30):
+        loss = m.compute_loss(imgs, texts, acts, mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert first > 5.0  # ~log(259) at initialisation
+    assert loss.item() < 0.6 * first
+
+
+def test_save_load_round_trip_gives_identical_generate(model, tmp_path):
+    model.stats = {"action": NormStats(np.zeros(4), np.ones(4), -np.ones(4), np.ones(4))}
+    model.extra = {"image_size": 16}
+    model.save_pretrained(tmp_path / "g")
+    model.save_pretrained(tmp_path / "g")  # overwriting an existing directory is atomic too
+    raw = json.loads((tmp_path / "g" / "config.json").read_text())
+    assert raw["policy_type"] == "generalist" and raw["backend"] == "tiny"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g"]
+    loaded = TinyGeneralist.from_pretrained(tmp_path / "g")
+    # the frozen text encoder's states depend (~1e-4) on which strings it first encoded together
+    loaded._text = model.text
+    a, b = model.generate(images(), ["push the block"] * 2), loaded.generate(images(), ["push the block"] * 2)
+    assert torch.equal(a.actions, b.actions) and torch.equal(a.latents, b.latents)
+    assert torch.equal(a.latents_mask, b.latents_mask)
+    assert loaded.stats["action"].to_dict() == model.stats["action"].to_dict()
+    policy = from_pretrained(tmp_path / "g")
+    assert isinstance(policy, GeneralistPolicy) and policy.image_size == 16
+    (tmp_path / "g" / "model.safetensors").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="corrupt weights"):
+        from_pretrained(tmp_path / "g")
+
+
+# --- training loop ----------------------------------------------------------------------------
+def weights(run):
+    return load_file(str(latest_checkpoint(run) / "pretrained_model" / "model.safetensors"))
+
+
+def test_train_saves_a_policy_that_acts_open_loop_or_replanning(dataset, tmp_path):
+    final = tg.train_generalist(cfg(dataset, tmp_path / "run", steps=4), progress=False)
+    assert final.is_dir() and (tmp_path / "run" / "train_summary.json").is_file()
+    policy = from_pretrained(tmp_path / "run")
+    assert isinstance(policy, GeneralistPolicy) and policy.image_keys == [CAM]
+    assert (policy.action_dim, policy.proprio_dim, policy.image_size, policy.replan_every) == (4, None, 16, 3)
+    check_compatible(policy, SimpleNamespace(action_dim=4, proprio_dim=7, task="t"))
+    with pytest.raises(ValueError, match="action_dim"):
+        check_compatible(policy, SimpleNamespace(action_dim=7, proprio_dim=4, task="t"))
+    calls = {"n": 0}
+    real = policy.generalist.generate
+
+    def counting(*a, **k):
+        calls["n"] += 1
+        return real(*a, **k)
+
+    policy.generalist.generate = counting
+    obs = {CAM: np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
+    lo, hi = policy.stats["action"].min, policy.stats["action"].max
+    for _ in range(7):
+        a = policy.select_action(obs, "push the block")
+        assert a.shape == (4,) and ((a >= lo - 1e-4) & (a <= hi + 1e-4)).all()
+    assert calls["n"] == 3  # chunks of 3 executed open loop: steps 0, 3, 6
+    policy.reset()
+    policy.replan_every = 1
+    calls["n"] = 0
+    for _ in range(4):
+        policy.select_action(obs, "push the block")
+    assert calls["n"] == 4
+    with pytest.raises(ValueError, match="replan_every"):
+        policy.replan_every = 4
+
+
+def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, monkeypatch):
+    tg.train_generalist(cfg(dataset, tmp_path / "full"), progress=False)
+    calls = {"n": 0}
+    real = tg.random_shift
+
+    def dying_shift(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:  # during step index 5, after the checkpoint at step 4
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(tg, "random_shift", dying_shift)
+    with pytest.raises(KeyboardInterrupt):
+        tg.train_generalist(cfg(dataset, tmp_path / "cut"), progress=False)
+    monkeypatch.setattr(tg, "random_shift", real)
+    assert latest_checkpoint(tmp_path / "cut").name == "step-0000004"
+    with pytest.raises(FileExistsError, match="--resume"):
+        tg.train_generalist(cfg(dataset, tmp_path / "cut"), progress=False)
+    tg.train_generalist(cfg(dataset, tmp_path / "cut"), resume=True, progress=False)
+    a, b = weights(tmp_path / "full"), weights(tmp_path / "cut")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    sa = torch.load(latest_checkpoint(tmp_path / "full") / "training_state.pt", weights_only=False)
+    sb = torch.load(latest_checkpoint(tmp_path / "cut") / "training_state.pt", weights_only=False)
+    assert sa["step"] == sb["step"] == 6
+    for k in sa["model"]:
+        torch.testing.assert_close(sa["model"][k], sb["model"][k], rtol=0, atol=0, msg=k)
+
+
+def test_bad_generalist_inputs_give_clear_errors(dataset, tmp_path):
+    with pytest.raises(ValueError, match="camera 'nope'"):
+        tg.train_generalist(cfg(dataset, tmp_path / "a", cameras=["nope"]), progress=False)
+    with pytest.raises(ValueError, match="unknown fields"):
+        tg.train_generalist(TrainConfig(dataset=str(dataset), out=str(tmp_path / "b"), steps=1, logger="none",
+                                        overrides={"wdith": 3}), progress=False)
+    with pytest.raises(ValueError, match="multiple of patch_size"):
+        tiny_config(image_size=20).validate()
