@@ -51,3 +51,29 @@ def test_quickstart_fast_smoke(tmp_path):
     summary = json.loads((out / "quickstart_summary.json").read_text())
     assert set(summary["per_task_pc_success"]) == {"handle-press"}
     assert (out / "eval" / "eval_info.json").is_file()
+
+
+def test_generalist_train_eval_cache_bench(tmp_path, capsys):
+    ds, run, ev, cache = tmp_path / "ds", tmp_path / "gen", tmp_path / "eval", tmp_path / "cache"
+    assert main(["collect", "--tasks", "handle-press", "--episodes", "1", "--image-size", "32",
+                 "--cameras", "topview", "--out", str(ds)]) == 0
+    assert main(["train", "generalist", "--dataset", str(ds), "--backend", "tiny", "--steps", "2",
+                 "--batch-size", "4", "--out", str(run), "--logger", "none",
+                 "--set", '{"width": 32, "layers": 1, "heads": 2, "vision_layers": 1}']) == 0
+    assert main(["eval", "--policy", str(run), "--tasks", "handle-press", "--episodes", "1",
+                 "--max-steps", "3", "--replan-every", "1", "--out", str(ev)]) == 0
+    assert json.loads((ev / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    capsys.readouterr()
+    assert main(["cache", "generalist", "--generalist", str(run), "--dataset", str(ds), "--out", str(cache),
+                 "--batch-size", "16"]) == 0
+    from robodual.data.generalist_cache import GeneralistCache
+
+    c = GeneralistCache(cache)
+    assert c.complete and len(c) == LeRobotDataset(ds).num_frames and c.k_g == 8
+    capsys.readouterr()
+    assert main(["bench", "generalist", "--generalist", str(run), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["backend"] == "tiny" and res["params"] > 0 and res["chunk_ms"] > 0
+    # a generalist policy has no guidance to override
+    assert main(["eval", "--policy", str(run), "--tasks", "handle-press", "--episodes", "1",
+                 "--guidance-scale", "2", "--out", str(ev)]) == 2

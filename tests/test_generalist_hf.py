@@ -278,3 +278,19 @@ def test_clear_errors(model_dir, tmp_path):
     gen = HFGeneralist(make_config(model_dir), device="cpu")
     with pytest.raises(KeyError, match="missing image"):
         gen.generate({}, ["push the block"])
+
+
+def test_train_generalist_drives_the_hf_backend_with_grad_accumulation(model_dir, tmp_path):
+    from helpers import write_synthetic_dataset
+    from robodual.policies import from_pretrained
+    from robodual.training.config import TrainConfig
+    from robodual.training.train_generalist import train_generalist
+
+    ds = write_synthetic_dataset(tmp_path / "ds", episodes=2, length=10, size=16)
+    tc = TrainConfig(dataset=str(ds), out=str(tmp_path / "run"), backend="hf", model_path=str(model_dir),
+                     lora_rank=4, chunk_size=2, steps=2, batch_size=2, save_every=2, logger="none", lr=1e-3,
+                     ema_decay=0.0, overrides={"grad_accum": 2})
+    train_generalist(tc, progress=False)
+    policy = from_pretrained(tmp_path / "run")
+    obs = {CAM: np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
+    assert policy.select_action(obs, "push the block").shape == (4,)

@@ -31,22 +31,49 @@ def cmd_collect(a: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2, default=str))
 
 
-def _train_config(a: argparse.Namespace):
+def _train_config(a: argparse.Namespace, **kw):
     from ..training.config import TrainConfig
 
-    overrides = json.loads(a.set) if a.set else {}
+    try:
+        overrides = json.loads(a.set) if a.set else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--set must be a JSON object: {e}") from None
     return TrainConfig(
-        dataset=a.dataset, out=a.out, preset=a.preset, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
+        dataset=a.dataset, out=a.out, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
         seed=a.seed, save_every=a.save_every, logger=a.logger, device=a.device,
-        cameras=_csv(a.cameras) if a.cameras else None, image_size=a.image_size, overrides=overrides,
+        cameras=_csv(a.cameras) if a.cameras else None, image_size=a.image_size, overrides=overrides, **kw,
     )
 
 
 def cmd_train_specialist(a: argparse.Namespace) -> None:
     from ..training.train_specialist import train_specialist
 
-    final = train_specialist(_train_config(a), resume=a.resume, threads=a.threads)
+    final = train_specialist(_train_config(a, preset=a.preset), resume=a.resume, threads=a.threads)
     print(f"policy saved to {final}")
+
+
+def cmd_train_generalist(a: argparse.Namespace) -> None:
+    from ..training.train_generalist import train_generalist
+
+    tc = _train_config(a, backend=a.backend, model_path=a.model, lora_rank=a.lora_rank, chunk_size=a.chunk_size,
+                       ema_decay=a.ema_decay)
+    final = train_generalist(tc, resume=a.resume, threads=a.threads)
+    print(f"generalist saved to {final}")
+
+
+def cmd_cache_generalist(a: argparse.Namespace) -> None:
+    from ..policies.base import resolve_policy_dir
+    from ..policies.generalist_policy import GeneralistPolicy
+    from ..training.cache_generalist import cache_generalist, generalist_fingerprint
+
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    gdir = resolve_policy_dir(a.generalist)
+    generalist = GeneralistPolicy.from_pretrained(gdir, device=a.device).generalist
+    summary = cache_generalist(generalist, generalist_fingerprint(gdir), a.dataset, a.out, batch_size=a.batch_size)
+    print(json.dumps(summary, indent=2, default=str))
 
 
 def cmd_eval(a: argparse.Namespace) -> None:
@@ -60,7 +87,13 @@ def cmd_eval(a: argparse.Namespace) -> None:
         torch.set_num_threads(a.threads)
     policy = from_pretrained(a.policy, device=a.device)
     if a.guidance_scale is not None:
+        if not hasattr(policy.config, "specialist"):
+            raise ValueError("--guidance-scale applies to policies with a specialist")
         policy.config.specialist.guidance_scale = a.guidance_scale
+    if a.replan_every is not None:
+        if not hasattr(policy, "replan_every"):
+            raise ValueError("--replan-every applies to generalist-only policies")
+        policy.replan_every = a.replan_every
     tasks = resolve_tasks(a.env, a.tasks)
     info = evaluate(
         policy, env_name=a.env, tasks=tasks, episodes=a.episodes, out=a.out,
@@ -75,6 +108,13 @@ def cmd_bench_specialist(a: argparse.Namespace) -> None:
     from ..evaluation.bench import bench_specialist
 
     res = bench_specialist(a.preset, threads=a.threads, image_size=a.image_size)
+    print(json.dumps(res, indent=2 if not a.json else None))
+
+
+def cmd_bench_generalist(a: argparse.Namespace) -> None:
+    from ..evaluation.bench import bench_generalist
+
+    res = bench_generalist(a.generalist, threads=a.threads)
     print(json.dumps(res, indent=2 if not a.json else None))
 
 
@@ -126,6 +166,39 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--set", default=None, help='JSON of specialist config overrides, e.g. \'{"guidance_scale": 1.0}\'')
     ts.set_defaults(fn=cmd_train_specialist)
 
+    tg = tsub.add_parser("generalist", help="train the VLA generalist (next-token loss on action tokens)")
+    tg.add_argument("--dataset", required=True)
+    tg.add_argument("--backend", choices=["tiny", "hf"], default="tiny")
+    tg.add_argument("--model", default=None, help="hf backend: local directory of the base VLM")
+    tg.add_argument("--lora-rank", type=int, default=None, help="hf backend: LoRA rank (paper: 32; 0 = frozen)")
+    tg.add_argument("--chunk-size", type=int, default=None, help="k_g, actions per generated chunk (default 8)")
+    tg.add_argument("--steps", type=int, default=10_000)
+    tg.add_argument("--batch-size", type=int, default=32)
+    tg.add_argument("--lr", type=float, default=1e-3, help="tiny backend default; the paper's hf rate is 2e-5")
+    tg.add_argument("--ema-decay", type=float, default=0.0, help="0 = no EMA")
+    tg.add_argument("--out", required=True)
+    tg.add_argument("--resume", action="store_true")
+    tg.add_argument("--seed", type=int, default=0)
+    tg.add_argument("--save-every", type=int, default=1000)
+    tg.add_argument("--cameras", default=None)
+    tg.add_argument("--image-size", type=int, default=None)
+    tg.add_argument("--logger", choices=["tensorboard", "wandb", "none"], default="tensorboard")
+    tg.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    tg.add_argument("--threads", type=int, default=None)
+    tg.add_argument("--set", default=None, help="JSON of generalist config overrides, e.g. '{\"grad_accum\": 4}'")
+    tg.set_defaults(fn=cmd_train_generalist)
+
+    ca = sub.add_parser("cache", help="precompute model outputs")
+    casub = ca.add_subparsers(dest="what", required=True)
+    cg = casub.add_parser("generalist", help="run the generalist once over every dataset frame and store its outputs")
+    cg.add_argument("--generalist", required=True, help="a generalist training run or policy directory")
+    cg.add_argument("--dataset", required=True)
+    cg.add_argument("--out", required=True)
+    cg.add_argument("--batch-size", type=int, default=32)
+    cg.add_argument("--device", default="cpu")
+    cg.add_argument("--threads", type=int, default=None)
+    cg.set_defaults(fn=cmd_cache_generalist)
+
     e = sub.add_parser("eval", help="roll out a policy in simulation")
     e.add_argument("--policy", required=True, help="a training run or policy directory")
     e.add_argument("--env", default="metaworld")
@@ -137,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--max-steps", type=int, default=None)
     e.add_argument("--videos", type=int, default=1, help="episodes per task to record")
     e.add_argument("--guidance-scale", type=float, default=None, help="override the policy's guidance scale")
+    e.add_argument("--replan-every", type=int, default=None,
+                   help="generalist-only: execute this many actions of each chunk (1 = re-plan every step)")
     e.add_argument("--device", default="cpu")
     e.add_argument("--threads", type=int, default=None)
     e.set_defaults(fn=cmd_eval)
@@ -149,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--threads", type=int, default=None)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(fn=cmd_bench_specialist)
+    bg = bsub.add_parser("generalist", help="time to decode one action chunk at batch 1")
+    bg.add_argument("--generalist", default=None, help="a trained generalist (default: a random tiny one)")
+    bg.add_argument("--threads", type=int, default=None)
+    bg.add_argument("--json", action="store_true")
+    bg.set_defaults(fn=cmd_bench_generalist)
     return p
 
 

@@ -262,3 +262,56 @@ def _reference_sample(model, scheduler, cond, generator) -> torch.Tensor:
             out = _diffusion.guided(*out.chunk(2), scale)
         x = scheduler.step(out, t, x, generator=generator).prev_sample
     return x
+
+
+def bench_generalist(path: str | None = None, *, threads: int | None = None, repeats: int = 20, warmup: int = 3,
+                     instruction: str = "open the drawer") -> dict:
+    """Median time to decode one action chunk at batch 1 (greedy, with the backend's KV cache).
+
+    path: a trained generalist (run or policy directory); default: a randomly initialised tiny
+    generalist of the size the project trains for Meta-World (timing does not depend on weights).
+    """
+    from ..data.stats import NormStats
+    from ..generalist.configuration import TINY_DEFAULTS, GeneralistConfig
+    from ..generalist.tiny import TinyGeneralist
+    from ..policies.generalist_policy import GeneralistPolicy
+
+    old_threads = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        if path:
+            gen = GeneralistPolicy.from_pretrained(path).generalist
+        else:
+            cfg = GeneralistConfig(backend="tiny", action_dim=4, image_keys=["observation.images.topview"],
+                                   image_size=64, **TINY_DEFAULTS)
+            stats = {"action": NormStats(mean=np.zeros(4), std=np.ones(4), min=-np.ones(4), max=np.ones(4))}
+            gen = TinyGeneralist(cfg, stats)
+        gen.eval()
+        cfg = gen.config
+        rng = np.random.default_rng(0)
+        images = {k: torch.as_tensor(rng.integers(0, 256, (1, cfg.image_size, cfg.image_size, 3), dtype=np.uint8))
+                  for k in cfg.image_keys}
+        times = []
+        with torch.inference_mode():
+            for i in range(warmup + repeats):
+                t0 = time.perf_counter()
+                gen.generate(images, [instruction])
+                if i >= warmup:
+                    times.append((time.perf_counter() - t0) * 1e3)
+        parts = gen.parameter_breakdown()
+        return {
+            "backend": cfg.backend,
+            "params": int(parts["total"]),
+            "trainable_params": int(parts.get("trainable", parts["total"])),
+            "chunk_ms": float(np.median(times)),
+            "chunk_ms_p90": float(np.percentile(times, 90)),
+            "chunk_size": cfg.chunk_size,
+            "action_dim": cfg.action_dim,
+            "image_size": cfg.image_size,
+            "threads": torch.get_num_threads(),
+            "torch_version": torch.__version__,
+            "weights": path or "random",
+        }
+    finally:
+        torch.set_num_threads(old_threads)

@@ -46,6 +46,13 @@ class Generalist(nn.Module, abc.ABC):
         tokens, and their padding mask. Training of the specialist consumes exactly this output.
         """
 
+    def parameter_breakdown(self) -> dict[str, int]:
+        """Parameter counts for reports; backends may break `total` down further."""
+        return {
+            "total": sum(p.numel() for p in self.parameters()),
+            "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+        }
+
     @abc.abstractmethod
     def save_pretrained(self, path) -> None:
         """Write config + weights (only what is not loadable from elsewhere, e.g. LoRA adapters)."""

@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 BACKENDS = ("tiny", "hf")
+# The tiny backend's size for CPU training (fields of GeneralistConfig).
+TINY_DEFAULTS = {"width": 128, "layers": 4, "heads": 4, "vision_layers": 2, "patch_size": 8, "text_max_tokens": 16}
 
 
 @dataclass

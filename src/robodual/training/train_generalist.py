@@ -9,6 +9,8 @@ holds GeneralistConfig fields (e.g. {"width": 128, "layers": 4}); `ema_decay <= 
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import time
 from pathlib import Path
@@ -24,6 +26,7 @@ from ..data.lerobot_format import LeRobotDataset
 from ..data.sampler import ChunkSampler
 from ..data.stats import NormStats
 from ..generalist.base import backend_module
+from ..generalist.configuration import TINY_DEFAULTS
 from ..generalist.configuration import GeneralistConfig
 from ..policies.specialist_policy import images_to_tensor
 from ..policies.text_condition import TextEmbedder
@@ -35,7 +38,6 @@ from .logger import make_logger
 from .train_specialist import _resolve_run, dataset_image_keys
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
-TINY_DEFAULTS = {"width": 128, "layers": 4, "heads": 4, "vision_layers": 2, "patch_size": 8, "text_max_tokens": 16}
 
 
 def build_generalist_config(tc: TrainConfig, ds: LeRobotDataset) -> tuple[GeneralistConfig, dict]:
@@ -95,10 +97,14 @@ def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, thread
     stats = {ACTION_KEY: NormStats.from_stats(ds.stats[ACTION_KEY])}
     torch.manual_seed(tc.seed)  # identical initial weights on every rank and every run
     model = model_cls(gcfg, stats, extra=extra).to(device)
-    text = TextEmbedder(gcfg.text_model_path, gcfg.text_max_tokens)
-    model._text = text
-    task_lat, task_mask = text.encode(list(ds.tasks))
-    task_lat, task_mask = task_lat.to(device), task_mask.to(device)
+    # The tiny backend takes frozen sentence-encoder states of the instruction; a Hugging Face
+    # VLM tokenizes the instruction itself.
+    text_states = gcfg.backend == "tiny"
+    if text_states:
+        text = TextEmbedder(gcfg.text_model_path, gcfg.text_max_tokens)
+        model._text = text
+        task_lat, task_mask = text.encode(list(ds.tasks))
+        task_lat, task_mask = task_lat.to(device), task_mask.to(device)
 
     image_keys = gcfg.image_keys
     keys = [*image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
@@ -146,27 +152,37 @@ def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, thread
         # Randomness is a function of (seed, rank, step), as in train_specialist.
         rng = np.random.default_rng([tc.seed, info.rank, step])
         gen = torch.Generator(device).manual_seed(int(rng.integers(2**62)))
-        b = sampler.sample(tc.batch_size, rng)
-        ti = torch.as_tensor(b["task_index"], device=device)
-        images = {
-            k: random_shift(images_to_tensor(b[k], gcfg.image_size, device), tc.random_shift, gen) for k in image_keys
-        }
-        actions = action_stats.normalize(torch.as_tensor(b["actions"], device=device))
-        mask = torch.as_tensor(b["action_mask"], device=device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-            loss, acc = train_model(images, task_lat[ti], task_mask[ti], actions, mask, return_accuracy=True)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"training loss became {loss.item()} at step {step}")
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss_sum = acc_sum = 0.0
+        for micro in range(gcfg.grad_accum):  # gradient accumulation: grad_accum micro-batches per step
+            b = sampler.sample(tc.batch_size, rng)
+            actions = action_stats.normalize(torch.as_tensor(b["actions"], device=device))
+            mask = torch.as_tensor(b["action_mask"], device=device)
+            sync = micro == gcfg.grad_accum - 1 or not info.enabled
+            with (contextlib.nullcontext() if sync else train_model.no_sync()):
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                    if text_states:
+                        ti = torch.as_tensor(b["task_index"], device=device)
+                        images = {k: random_shift(images_to_tensor(b[k], gcfg.image_size, device), tc.random_shift, gen)
+                                  for k in image_keys}
+                        loss, acc = train_model(images, task_lat[ti], task_mask[ti], actions, mask, return_accuracy=True)
+                    else:
+                        images = {k: torch.as_tensor(b[k], device=device) for k in image_keys}
+                        instructions = [ds.tasks[i] for i in b["task_index"]]
+                        loss, acc = train_model(images, instructions, actions, mask, return_accuracy=True)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"training loss became {loss.item()} at step {step}")
+                (loss / gcfg.grad_accum).backward()
+            loss_sum += loss.item() / gcfg.grad_accum
+            acc_sum += acc.item() / gcfg.grad_accum
         grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)  # after backward
         optimizer.step()
         lr_sched.step()
         if ema is not None:
             ema.step(params)
         done += 1
-        loss_acc += loss.item()
-        acc_acc += acc.item()
+        loss_acc += loss_sum
+        acc_acc += acc_sum
         loss_n += 1
         if info.is_main and ((step + 1) % tc.log_every == 0 or step + 1 == tc.steps):
             elapsed = time.perf_counter() - t0
