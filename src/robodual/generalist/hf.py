@@ -29,8 +29,6 @@ from __future__ import annotations
 import inspect
 import json
 import os
-import shutil
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -40,8 +38,14 @@ import torch.nn.functional as F
 from transformers import LogitsProcessor, LogitsProcessorList
 
 from .. import __version__
+from ..atomic import atomic_directory
 from ..data.stats import NormStats
-from ..policies.base import CONFIG_NAME, STATS_NAME, read_policy_config, resolve_policy_dir
+from ..policies.base import (
+    CONFIG_NAME,
+    STATS_NAME,
+    read_policy_config,
+    resolve_policy_dir,
+)
 from ..records import GeneralistOutput
 from .action_tokenizer import ActionTokenizer
 from .base import Generalist
@@ -545,9 +549,7 @@ class HFGeneralist(Generalist):
         """config.json + (LoRA adapter in adapter/ | full weights and processor in model/) + normalization.json,
         written to a temp dir and renamed into place. `state_dict`: this module's keys (e.g. EMA weights)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with atomic_directory(path) as tmp:
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config_dict(), indent=2))
             sd = None
             if state_dict is not None:
@@ -558,17 +560,6 @@ class HFGeneralist(Generalist):
                 self.core.save_pretrained(str(tmp / MODEL_DIR), state_dict=sd, safe_serialization=True)
                 self.processor.save_pretrained(str(tmp / MODEL_DIR))
             (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return path
 
     @classmethod

@@ -19,9 +19,6 @@ and to SEP at separator positions.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +28,15 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .. import __version__
+from ..atomic import atomic_directory
 from ..data.stats import NormStats
-from ..policies.base import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME, read_policy_config, resolve_policy_dir
+from ..policies.base import (
+    CONFIG_NAME,
+    STATS_NAME,
+    WEIGHTS_NAME,
+    read_policy_config,
+    resolve_policy_dir,
+)
 from ..records import GeneralistOutput
 from ..specialist.configuration import SensorConfig
 from ..specialist.encoders import ViTEncoder
@@ -350,24 +354,11 @@ class TinyGeneralist(Generalist):
     def save_pretrained(self, path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
         """config.json + model.safetensors + normalization.json, written to a temp dir and renamed."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with atomic_directory(path) as tmp:
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config_dict(), indent=2))
             sd = state_dict if state_dict is not None else self.state_dict()
             save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, str(tmp / WEIGHTS_NAME))
             (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return path
 
     @classmethod

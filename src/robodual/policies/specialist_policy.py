@@ -4,9 +4,6 @@ temporal aggregation, and Hugging Face-style save/load."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,13 +14,20 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .. import __version__
+from ..atomic import atomic_directory
 from ..data.stats import NormStats
 from ..records import GeneralistOutput, SpecialistCondition
 from ..specialist.aggregation import TemporalAggregator
 from ..specialist.configuration import SpecialistConfig
 from ..specialist.diffusion import make_scheduler, sample, training_loss
 from ..specialist.modeling import SpecialistModel
-from .base import CONFIG_NAME, STATS_NAME, WEIGHTS_NAME, read_policy_config, resolve_policy_dir
+from .base import (
+    CONFIG_NAME,
+    STATS_NAME,
+    WEIGHTS_NAME,
+    read_policy_config,
+    resolve_policy_dir,
+)
 from .conditioning import shifted_window
 from .text_condition import TextEmbedder
 
@@ -200,24 +204,11 @@ class SpecialistPolicy(nn.Module):
     def save_pretrained(self, path: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
         """Write config, weights and stats atomically (a temp dir renamed into place)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with atomic_directory(path) as tmp:
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2))
             sd = state_dict if state_dict is not None else self.model.state_dict()
             save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, str(tmp / WEIGHTS_NAME))
             (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return path
 
     @classmethod
