@@ -942,7 +942,7 @@ class LeRobotDatasetWriter:
         if root.exists() and any(root.iterdir()):
             if not resume:
                 raise FileExistsError(
-                    f"dataset directory {root} already exists and is not empty. Pass resume=True to "
+                    f"dataset directory {root} already exists and is not empty. Pass --resume (resume=True) to "
                     "append episodes to the dataset there, or choose another directory."
                 )
             self._reopen(fps, user, robot_type)
