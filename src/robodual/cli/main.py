@@ -8,10 +8,6 @@ import os
 import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# Idle OpenMP threads sleep instead of spinning: with spinning, two torch threads become several
-# times slower as soon as anything else runs on the machine (measured: 83 ms vs 36 ms per control
-# step of the cpu preset on a busy 2-core machine). Read when torch loads, so set before that.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 
