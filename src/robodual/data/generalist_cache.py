@@ -36,8 +36,6 @@ import mmap
 import os
 import re
 import struct
-import uuid
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +43,7 @@ import numpy as np
 import torch
 from safetensors.numpy import save_file
 
+from ..atomic import atomic_write_json, json_default, temp_path
 from ..records import GeneralistOutput
 
 __all__ = [
@@ -72,18 +71,8 @@ _TENSORS = ("actions", "latents", "latents_mask", "index")
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"Object of type {type(o).__name__} is not JSON serializable")
-
-
 def _canonical(obj) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default).encode()
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default).encode()
 
 
 def _sha256(data: bytes) -> str:
@@ -96,23 +85,6 @@ def _fsync_file(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-
-
-def _atomic_write_json(obj, path: Path) -> None:
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=2, default=_json_default)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _to_numpy(x, what: str) -> np.ndarray:
@@ -316,7 +288,7 @@ class GeneralistCacheWriter:
         self._buf: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._buffered = 0
         if info is not existing or _canonical(info) != existing_raw:
-            _atomic_write_json(self.info, self.path / INFO_NAME)  # before deleting what it no longer lists
+            atomic_write_json(self.info, self.path / INFO_NAME)  # before deleting what it no longer lists
         listed = {s["file"] for s in info["shards"]}
         for p in self.path.iterdir():  # leftovers of a killed run: temp files, unlisted shards
             if p.is_file() and ((p.name.startswith(".") and p.name.endswith(".tmp"))
@@ -412,7 +384,7 @@ class GeneralistCacheWriter:
         number = len(self.info["shards"])
         name = SHARD_PATTERN.format(number)
         final = self.path / name
-        tmp = _tmp_name(final)
+        tmp = temp_path(final)
         try:
             save_file(
                 {"actions": actions, "latents": latents, "latents_mask": mask, "index": index}, str(tmp),
@@ -425,7 +397,7 @@ class GeneralistCacheWriter:
                 tmp.unlink()
         self.info["shards"].append({"file": name, "start": start, "stop": start + n, "latents_len": L})
         self.info["max_latents"] = max(int(self.info["max_latents"]), L)
-        _atomic_write_json(self.info, self.path / INFO_NAME)  # the commit point
+        atomic_write_json(self.info, self.path / INFO_NAME)  # the commit point
         self._buf, self._buffered = [], 0
 
     def finish(self) -> dict:
@@ -437,7 +409,7 @@ class GeneralistCacheWriter:
             )
         if not self.info["complete"]:
             self.info["complete"] = True
-            _atomic_write_json(self.info, self.path / INFO_NAME)
+            atomic_write_json(self.info, self.path / INFO_NAME)
         return self.info
 
     def close(self) -> None:

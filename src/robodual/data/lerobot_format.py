@@ -49,6 +49,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..atomic import atomic_write_json, json_default, temp_path
 from .stats import aggregate_stats, compute_stats, image_stats_subsample
 
 __all__ = [
@@ -96,35 +97,18 @@ def _commit_replace(src: Path, dst: Path) -> None:
     os.replace(src, dst)
 
 
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"Object of type {type(o).__name__} is not JSON serializable")
-
-
 def _dump_json(obj, path: Path) -> None:
     with open(path, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=4, ensure_ascii=False, default=_json_default)
+        json.dump(obj, f, indent=4, ensure_ascii=False, default=json_default)
 
 
 def _atomic_write_json(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        _dump_json(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_json(obj, path, indent=4)
 
 
 def _atomic_write_table(table: pa.Table, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp = temp_path(path)
     try:
         pq.write_table(table, tmp, compression="snappy")
         os.replace(tmp, path)
@@ -1159,7 +1143,7 @@ class LeRobotDatasetWriter:
         """Atomically write ``obj`` (JSON-serializable; numpy values allowed) to meta/<name>.json."""
         self._check_open()
         path = self.root / "meta" / f"{_extra_name(name)}.json"
-        json.dumps(obj, default=_json_default)  # fail before touching the disk
+        json.dumps(obj, default=json_default)  # fail before touching the disk
         _atomic_write_json(obj, path)
 
     def read_extra(self, name: str, default: Any = None) -> Any:
@@ -1331,7 +1315,7 @@ class LeRobotDatasetWriter:
             moves.append((stats_staged, self.root / STATS_PATH))
 
             # info.json last: the commit point
-            new_info = json.loads(json.dumps(info, default=_json_default))
+            new_info = json.loads(json.dumps(info, default=json_default))
             for key, vinfo in new_video_info.items():
                 new_info["features"][key]["info"] = vinfo
             new_info["total_episodes"] = ep_idx + 1
