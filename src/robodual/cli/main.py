@@ -44,7 +44,8 @@ def _train_config(a: argparse.Namespace, **kw):
 def cmd_train_specialist(a: argparse.Namespace) -> None:
     from ..training.train_specialist import train_specialist
 
-    final = train_specialist(_train_config(a, preset=a.preset), resume=a.resume, threads=a.threads)
+    tc = _train_config(a, preset=a.preset, generalist=a.generalist, cache=a.cache, latency_max=a.latency_max)
+    final = train_specialist(tc, resume=a.resume, threads=a.threads)
     print(f"policy saved to {final}")
 
 
@@ -160,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     ts.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ts.add_argument("--set", default=None, help='JSON of specialist config overrides, e.g. \'{"guidance_scale": 1.0}\'')
+    ts.add_argument("--generalist", default=None,
+                    help="dual system: condition on this trained generalist (run or policy directory)")
+    ts.add_argument("--cache", default=None,
+                    help="the generalist's outputs on --dataset (robodual cache generalist); without it the "
+                         "generalist runs on the fly (slow)")
+    ts.add_argument("--latency-max", type=int, default=None,
+                    help="latency-aware augmentation: largest offset tau in ticks (default k_g; 0 = off)")
     ts.set_defaults(fn=cmd_train_specialist)
 
     tg = tsub.add_parser("generalist", help="train the VLA generalist (next-token loss on action tokens)")

@@ -40,7 +40,16 @@ class SpecialistPolicyConfig:
     text_encoder_path: str | None = None  # None: the bundled all-MiniLM-L6-v2
     text_max_tokens: int = 32
     temporal_aggregation: bool = True
+    # Dual system: the generalist the specialist was trained with (a policy directory, never
+    # copied: a real VLA is many GB) and the fingerprint of its files, checked on load.
+    generalist_path: str | None = None
+    generalist_fingerprint: str | None = None
+    latency_max: int | None = None  # the largest offset tau seen in training (None: no generalist)
     extra: dict = field(default_factory=dict)  # free-form provenance (dataset, preset)
+
+    @property
+    def is_dual(self) -> bool:
+        return self.generalist_path is not None
 
     @property
     def image_keys(self) -> list[str]:
@@ -48,7 +57,7 @@ class SpecialistPolicyConfig:
 
     def to_dict(self) -> dict:
         return {
-            "policy_type": "specialist",
+            "policy_type": "dual" if self.is_dual else "specialist",
             "robodual_version": __version__,
             "specialist": self.specialist.to_dict(),
             "state_key": self.state_key,
@@ -56,6 +65,9 @@ class SpecialistPolicyConfig:
             "text_encoder_path": self.text_encoder_path,
             "text_max_tokens": self.text_max_tokens,
             "temporal_aggregation": self.temporal_aggregation,
+            "generalist_path": self.generalist_path,
+            "generalist_fingerprint": self.generalist_fingerprint,
+            "latency_max": self.latency_max,
             "extra": self.extra,
         }
 
@@ -77,6 +89,10 @@ def images_to_tensor(images: np.ndarray | torch.Tensor, size: int, device: torch
     if x.shape[-2:] != (size, size):
         x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
     return x
+
+
+#: normalisation-stats key of the generalist's action space (its bins live in [-1, 1] of these).
+GENERALIST_ACTION_STATS = "generalist.action"
 
 
 class SpecialistPolicy(nn.Module):
@@ -115,6 +131,14 @@ class SpecialistPolicy(nn.Module):
         return self.model.register.device
 
     # --- conditioning -------------------------------------------------------------------------
+    def generalist_actions_to_specialist(self, actions: torch.Tensor) -> torch.Tensor:
+        """Generalist bin centres (normalised by the generalist's stats) -> the specialist's action
+        normalisation, so the two may be trained on data with different ranges."""
+        g = self.stats.get(GENERALIST_ACTION_STATS)
+        if g is None:
+            return actions
+        return self.stats[self.config.action_key].normalize(g.unnormalize(actions.float()))
+
     @property
     def text(self) -> TextEmbedder:
         if self._text is None:
@@ -147,7 +171,8 @@ class SpecialistPolicy(nn.Module):
         )
         if generalist is not None:
             cond.latents, cond.latents_mask = generalist.latents.to(self.device), generalist.latents_mask.to(self.device)
-            acts, mask = shifted_window(generalist.actions.to(self.device), age, cfg.chunk_size)
+            acts = self.generalist_actions_to_specialist(generalist.actions.to(self.device))
+            acts, mask = shifted_window(acts, age, cfg.chunk_size)
             cond.generalist_actions, cond.generalist_actions_mask = acts, mask
         elif cfg.use_latents and instructions is not None:
             cond.latents, cond.latents_mask = self.text_latents(instructions)
@@ -158,13 +183,18 @@ class SpecialistPolicy(nn.Module):
         self, batch: dict, generator: torch.Generator | None = None, model: nn.Module | None = None
     ) -> torch.Tensor:
         """batch: state (B, P) raw, actions (B, k_s, A) raw, action_mask (B, k_s), images key -> (B, C, S, S)
-        float, latents/latents_mask (B, L, D)/(B, L) (already encoded)."""
+        float, latents/latents_mask (B, L, D)/(B, L) (already encoded), optionally
+        generalist_actions/_mask (B, k_s, A)/(B, k_s): the shifted window, in the generalist's
+        normalisation (remapped here, as in `build_condition`)."""
+        gen = batch.get("generalist_actions")
+        if gen is not None:
+            gen = self.generalist_actions_to_specialist(gen) * batch["generalist_actions_mask"][..., None]
         cond = SpecialistCondition(
             proprio=self.stats[self.config.state_key].normalize(batch["state"]),
             images=batch["images"],
             latents=batch.get("latents"),
             latents_mask=batch.get("latents_mask"),
-            generalist_actions=batch.get("generalist_actions"),
+            generalist_actions=gen,
             generalist_actions_mask=batch.get("generalist_actions_mask"),
         )
         actions = self.stats[self.config.action_key].normalize(batch["actions"])
@@ -215,7 +245,7 @@ class SpecialistPolicy(nn.Module):
     def from_pretrained(cls, path: str | Path, device: str = "cpu") -> "SpecialistPolicy":
         d = resolve_policy_dir(path)
         raw = read_policy_config(d)
-        if raw["policy_type"] != "specialist":
+        if raw["policy_type"] not in ("specialist", "dual"):
             raise ValueError(f"{d} holds a {raw['policy_type']!r} policy, not a specialist")
         try:
             config = SpecialistPolicyConfig.from_dict(raw)

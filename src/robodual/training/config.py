@@ -36,6 +36,11 @@ class TrainConfig:
     model_path: str | None = None  # hf backend: a local model directory
     lora_rank: int | None = None  # hf backend: None = the config's default (the paper's 32)
     chunk_size: int | None = None  # k_g; None = the GeneralistConfig default
+    # dual system (train_specialist with a generalist): its run/policy directory, an optional
+    # cache of its outputs on this dataset, and the largest latency offset tau (None: k_g; 0: off)
+    generalist: str | None = None
+    cache: str | None = None
+    latency_max: int | None = None
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"):
@@ -45,6 +50,10 @@ class TrainConfig:
             raise ValueError(f"train config: logger must be tensorboard, wandb or none, got {self.logger!r}")
         if self.mixed_precision not in ("auto", "bf16", "no"):
             raise ValueError(f"train config: mixed_precision must be auto, bf16 or no, got {self.mixed_precision!r}")
+        if self.cache and not self.generalist:
+            raise ValueError("train config: cache needs generalist (the run that made the cache)")
+        if self.latency_max is not None and self.latency_max < 0:
+            raise ValueError(f"train config: latency_max must be >= 0, got {self.latency_max}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"train config: device must be auto, cpu or cuda, got {self.device!r}")
 

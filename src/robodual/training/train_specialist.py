@@ -18,13 +18,20 @@ from tqdm.auto import tqdm
 from ..data.lerobot_format import LeRobotDataset
 from ..data.sampler import ChunkSampler
 from ..data.stats import NormStats
-from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig, images_to_tensor
+from ..policies.conditioning import latency_offsets, shifted_window
+from ..policies.specialist_policy import (
+    GENERALIST_ACTION_STATS,
+    SpecialistPolicy,
+    SpecialistPolicyConfig,
+    images_to_tensor,
+)
 from ..policies.text_condition import TextEmbedder
 from ..specialist.configuration import preset
 from .augment import random_shift
 from .checkpoint import latest_checkpoint, load_training_state, save_checkpoint
 from .config import TrainConfig
 from .distributed import DistInfo, cleanup, init_distributed
+from .generalist_source import GeneralistSource
 from .logger import make_logger
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
@@ -101,21 +108,37 @@ def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, thread
     amp = tc.mixed_precision == "bf16" or (tc.mixed_precision == "auto" and device.type == "cuda")
 
     ds = LeRobotDataset(tc.dataset)
-    text = TextEmbedder()
-    pcfg = build_policy_config(tc, ds, text.dim)  # validates the dataset before anything is written
+    # Dual system: condition on the generalist's outputs (cache or on the fly); otherwise on a
+    # text embedding of the instruction. Both are validated before anything is written.
+    gsrc = GeneralistSource(tc.generalist, ds, device, tc.cache) if tc.generalist else None
+    text = None if gsrc else TextEmbedder()
+    pcfg = build_policy_config(tc, ds, gsrc.latent_dim if gsrc else text.dim)
+    latency_max = None
+    if gsrc:
+        latency_max = gsrc.k_g if tc.latency_max is None else tc.latency_max
+        pcfg.generalist_path, pcfg.generalist_fingerprint = str(gsrc.path.resolve()), gsrc.fingerprint
+        pcfg.latency_max = latency_max
+        pcfg.extra["generalist_cache"] = str(tc.cache) if tc.cache else None
     if info.is_main and ckpt is None:
         run.mkdir(parents=True, exist_ok=True)
         (run / "train_config.json").write_text(tc.to_json())
     info.barrier()
     stats = {k: NormStats.from_stats(ds.stats[k]) for k in (STATE_KEY, ACTION_KEY)}
+    if gsrc:
+        stats[GENERALIST_ACTION_STATS] = gsrc.action_stats
     torch.manual_seed(tc.seed)  # identical initial weights on every rank and every run
     policy = SpecialistPolicy(pcfg, stats).to(device)
-    policy._text = text
-    task_lat, task_mask = text.encode(list(ds.tasks))
-    task_lat, task_mask = task_lat.to(device), task_mask.to(device)
+    if text is not None:
+        policy._text = text
+        task_lat, task_mask = text.encode(list(ds.tasks))
+        task_lat, task_mask = task_lat.to(device), task_mask.to(device)
 
+    on_the_fly = gsrc is not None and gsrc.cache is None
     keys = [*pcfg.image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
-    sampler = ChunkSampler(ds.load_columns(keys), image_keys=pcfg.image_keys, chunk_size=pcfg.specialist.chunk_size)
+    if on_the_fly:
+        keys += [k for k in gsrc.image_keys if k not in keys]
+    columns = ds.load_columns(keys)
+    sampler = ChunkSampler(columns, image_keys=pcfg.image_keys, chunk_size=pcfg.specialist.chunk_size)
 
     model = policy.model
     params = [p for p in model.parameters() if p.requires_grad]
@@ -154,8 +177,18 @@ def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, thread
         # uninterrupted one would have, without saving generator states.
         rng = np.random.default_rng([tc.seed, info.rank, step])
         gen = torch.Generator(device).manual_seed(int(rng.integers(2**62)))
-        b = sampler.sample(tc.batch_size, rng)
-        ti = torch.as_tensor(b["task_index"], device=device)
+        if gsrc is None:
+            b = sampler.sample(tc.batch_size, rng)
+        else:
+            # Latency-aware augmentation: the generalist saw frame t, the specialist sees t + tau
+            # and denoises the actions from t + tau on, conditioned on the shifted window.
+            t = rng.integers(0, sampler.num_frames, size=tc.batch_size)
+            tau = latency_offsets(t, sampler.episode_end, latency_max, rng)
+            b = sampler.gather(t + tau)
+            out = gsrc.outputs(t, columns)
+            g_actions, g_mask = shifted_window(
+                out.actions, torch.as_tensor(tau, device=device), pcfg.specialist.chunk_size
+            )
         batch = {
             "state": torch.as_tensor(b["state"], device=device),
             "actions": torch.as_tensor(b["actions"], device=device),
@@ -164,9 +197,13 @@ def _train(tc: TrainConfig, resume: bool, progress: bool, info: DistInfo, thread
                 s.name: random_shift(images_to_tensor(b[s.name], s.image_size, device), tc.random_shift, gen)
                 for s in pcfg.specialist.sensors
             },
-            "latents": task_lat[ti],
-            "latents_mask": task_mask[ti],
         }
+        if gsrc is None:
+            ti = torch.as_tensor(b["task_index"], device=device)
+            batch.update(latents=task_lat[ti], latents_mask=task_mask[ti])
+        else:
+            batch.update(latents=out.latents, latents_mask=out.latents_mask,
+                         generalist_actions=g_actions, generalist_actions_mask=g_mask)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             loss = policy.compute_loss(batch, gen, model=train_model)
         if not torch.isfinite(loss):
