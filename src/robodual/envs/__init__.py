@@ -34,6 +34,7 @@ __all__ = [
 #: env name -> module implementing it (see the module docstring for the contract).
 ENV_REGISTRY: dict[str, str] = {
     "metaworld": "robodual.envs.metaworld",
+    "aloha": "robodual.envs.aloha",
 }
 
 
@@ -65,7 +66,7 @@ def make_env(
     **kwargs: Any,
 ) -> RobotEnv:
     """Build task ``task`` of simulator ``env``; extra keyword arguments go to the simulator
-    (Meta-World: ``max_episode_steps``, ``terminate_after_success``)."""
+    (Meta-World and ALOHA: ``max_episode_steps``, ``terminate_after_success``)."""
     return env_module(env).make_env(
         task, seed=seed, cameras=list(cameras), image_size=int(image_size), **kwargs
     )
