@@ -63,4 +63,8 @@ def from_pretrained(path: str | Path, device: str = "cpu"):
         from .generalist_policy import GeneralistPolicy
 
         return GeneralistPolicy.from_pretrained(path, device=device)
+    if kind == "dual":
+        from .dual_policy import DualPolicy
+
+        return DualPolicy.from_pretrained(path, device=device)
     raise ValueError(f"unknown policy_type {kind!r} in {resolve_policy_dir(path) / CONFIG_NAME}")

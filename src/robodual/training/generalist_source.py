@@ -12,7 +12,7 @@ from ..generalist.base import Generalist
 from ..policies.base import resolve_policy_dir
 from ..policies.generalist_policy import GeneralistPolicy
 from ..records import GeneralistOutput
-from .cache_generalist import generalist_fingerprint
+from ..generalist.fingerprint import generalist_fingerprint
 
 
 class GeneralistSource:

@@ -1,0 +1,146 @@
+"""The dual system at control time: the specialist on every tick, conditioned on the newest
+generalist output through the shifted window set by that output's *measured* age.
+
+Per tick (`step`):
+1. take the newest output the generalist channel has completed;
+2. if the channel is idle, hand it this tick's observation (the newest it can get);
+3. age = this tick - the tick of the observation the output was computed from. With age < k_g
+   the specialist sees the generalist's actions from `age` on (shifted window); with age >= k_g
+   none are left and it continues on the latents alone (the branch the generalist-action
+   dropout trained); past `staleness_limit` ticks `StaleGeneralistError` is raised so the
+   caller can hold position;
+4. the specialist denoises a chunk, which temporal aggregation blends with the earlier ones.
+
+The channel decides what asynchrony means: a worker process (real time), simulated time, or the
+paper's blocking every-N-ticks scheme (see `channels.py`, `worker.py`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..envs.base import IMAGE_KEY_PREFIX
+from ..records import GeneralistOutput
+from .channels import GeneralistChannel, GeneralistResult
+from .timing import TickRecord, WorkerEvent, summarize
+
+
+class StaleGeneralistError(RuntimeError):
+    """The newest generalist output is older than the runtime's staleness limit."""
+
+    def __init__(self, tick: int, age: int | None, limit: int):
+        self.tick, self.age, self.limit = tick, age, limit
+        what = "no generalist output yet" if age is None else f"the newest generalist output is {age} ticks old"
+        super().__init__(f"tick {tick}: {what} (staleness limit {limit} ticks); hold position")
+
+
+class DualRuntime:
+    def __init__(
+        self,
+        specialist,
+        channel: GeneralistChannel,
+        *,
+        k_g: int,
+        staleness_limit: int | None = None,
+        period_s: float | None = None,
+        specialist_threads: int | None = None,
+        first_output_timeout_s: float = 600.0,
+    ):
+        """specialist: a SpecialistPolicy trained with a generalist. staleness_limit: ticks
+        (default 4 k_g). period_s: the control period, for missed-deadline accounting."""
+        self.specialist, self.channel, self.k_g = specialist, channel, int(k_g)
+        self.staleness_limit = int(staleness_limit if staleness_limit is not None else 4 * self.k_g)
+        if self.staleness_limit < 0:
+            raise ValueError(f"staleness_limit must be >= 0 ticks, got {self.staleness_limit}")
+        self.period_s = period_s
+        self.first_output_timeout_s = float(first_output_timeout_s)
+        if specialist_threads:
+            torch.set_num_threads(int(specialist_threads))
+        self.records: list[TickRecord] = []
+        self.reset()
+
+    # -- episode -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.specialist.reset()
+        if hasattr(self.channel, "reset"):
+            self.channel.reset()
+        self.tick = 0
+        self.latest: GeneralistResult | None = None
+        self.instruction: str | None = None
+
+    @staticmethod
+    def _images(obs: dict) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in obs.items() if k.startswith(IMAGE_KEY_PREFIX)}
+
+    def _take(self, res: GeneralistResult | None) -> None:
+        if res is not None and (self.latest is None or res.output.tick >= self.latest.output.tick):
+            self.latest = res
+
+    @property
+    def events(self) -> list[WorkerEvent]:
+        return self.channel.events
+
+    # -- control -------------------------------------------------------------------------------
+    def step(self, obs: dict, instruction: str) -> np.ndarray:
+        """One control tick: observation -> action. Raises StaleGeneralistError past the limit."""
+        t_start = time.perf_counter()
+        tick = self.tick
+        self.tick += 1
+        if instruction != self.instruction:  # a new task: nothing of the old one may condition it
+            self.instruction, self.latest = instruction, None
+        self._take(self.channel.poll(tick))
+        if self.channel.idle:
+            self.channel.submit(self._images(obs), instruction, tick)
+            self._take(self.channel.poll(tick))
+        if self.latest is None and tick == 0:
+            # Episode start: the robot waits for the first plan rather than move unguided.
+            self._take(self.channel.wait(tick, self.first_output_timeout_s))
+        out: GeneralistOutput | None = self.latest.output if self.latest else None
+        age = None if out is None else tick - out.tick
+        if age is None or age > self.staleness_limit:
+            self.records.append(TickRecord(tick, 0.0, age, out.tick if out else None,
+                                           self.latest.latency_s * 1e3 if self.latest else None, 0,
+                                           tick_ms=(time.perf_counter() - t_start) * 1e3))
+            raise StaleGeneralistError(tick, age, self.staleness_limit)
+        t0 = time.perf_counter()
+        action = self.specialist.select_action(obs, instruction, generalist=out, age=age)
+        t1 = time.perf_counter()
+        tick_s = t1 - t_start
+        self.records.append(TickRecord(
+            tick=tick, specialist_ms=(t1 - t0) * 1e3, age=age, generalist_tick=out.tick,
+            generalist_ms=self.latest.latency_s * 1e3, window=max(0, self.k_g - age),
+            missed_deadline=bool(self.period_s is not None and tick_s > self.period_s), tick_ms=tick_s * 1e3,
+        ))
+        return action
+
+    def summary(self) -> dict:
+        return summarize(self.records, self.events)
+
+    def close(self) -> None:
+        self.channel.close()
+
+
+class ControlClock:
+    """A fixed-rate clock: `wait()` sleeps until the next tick's deadline and reports whether the
+    previous tick overran its period (a missed deadline). A late tick does not try to catch up:
+    the schedule restarts from now, as a real-time controller would."""
+
+    def __init__(self, hz: float):
+        if hz <= 0:
+            raise ValueError(f"control rate must be > 0 Hz, got {hz}")
+        self.period_s = 1.0 / float(hz)
+        self._next = time.perf_counter() + self.period_s
+        self.missed = 0
+
+    def wait(self) -> bool:
+        now = time.perf_counter()
+        if now > self._next:
+            self.missed += 1
+            self._next = now + self.period_s
+            return True
+        time.sleep(self._next - now)
+        self._next += self.period_s
+        return False

@@ -1,0 +1,148 @@
+"""Dual-system conditioning and training: the latency offset, the shifted window, training from
+the cache or on the fly, the dual checkpoint, and the simulated / blocking runtimes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from dual_fixtures import K_G, SPEC_TINY, build_dual
+from helpers import CAM
+
+from robodual.data.sampler import ChunkSampler
+from robodual.policies.base import from_pretrained
+from robodual.policies.conditioning import latency_offsets, shifted_window
+from robodual.policies.dual_policy import DualPolicy
+from robodual.runtime import StaleGeneralistError, make_runtime
+from robodual.training.config import TrainConfig
+from robodual.training.train_specialist import train_specialist
+
+
+@pytest.fixture(scope="module")
+def dual(tmp_path_factory):
+    torch.manual_seed(0)
+    return build_dual(tmp_path_factory.mktemp("dual"))
+
+
+def obs(seed=0):
+    rng = np.random.default_rng(seed)
+    return {CAM: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8), "observation.state": rng.normal(size=4).astype(np.float32)}
+
+
+# --- the latency-aware pairing on a hand-made sequence ------------------------------------------
+def test_latency_offset_pairs_the_right_generalist_actions_with_the_target():
+    """A 'perfect' generalist at frame t outputs the true actions t .. t+k_g-1. After the offset tau
+    the window's unmasked steps must be exactly the specialist's targets t+tau .. (no off-by-one)."""
+    k_g, k_s, length = 5, 3, 9
+    acts = np.arange(2 * length, dtype=np.float32).reshape(2 * length, 1) * 10  # action i = 10 i
+    cols = {CAM: np.zeros((2 * length, 1)), "observation.state": np.zeros((2 * length, 1), np.float32),
+            "action": acts, "episode_index": np.repeat([0, 1], length), "task_index": np.zeros(2 * length)}
+    sampler = ChunkSampler(cols, image_keys=[CAM], chunk_size=k_s)
+    rng = np.random.default_rng(0)
+    t = np.arange(2 * length)
+    for _ in range(20):
+        tau = latency_offsets(t, sampler.episode_end, k_g, rng)
+        assert tau.min() >= 0 and tau.max() <= k_g
+        assert np.all(t + tau < sampler.episode_end[t])  # never leaves the episode
+        end = sampler.episode_end[t]
+        gen = np.stack([acts[np.minimum(ti + np.arange(k_g), e - 1)] for ti, e in zip(t, end)])
+        window, mask = shifted_window(torch.from_numpy(gen), torch.from_numpy(tau), k_s)
+        target = sampler.gather(t + tau)
+        both = mask.numpy() & target["action_mask"] & (t[:, None] + np.arange(k_g)[None, :k_s] < end[:, None])
+        np.testing.assert_array_equal(window.numpy()[both], target["actions"][both])
+        # the consumed part is exactly tau steps: k_g - tau generalist actions remain
+        np.testing.assert_array_equal(mask.numpy().sum(1), np.clip(k_g - tau, 0, k_s))
+    tau_seen = np.concatenate([latency_offsets(t, sampler.episode_end, k_g, rng) for _ in range(50)])
+    assert set(tau_seen) == set(range(k_g + 1))  # tau in [0, k_g], both ends included
+
+
+def test_batched_window_matches_the_scalar_one():
+    gen = torch.randn(4, 6, 2)
+    ages = torch.tensor([0, 2, 5, 9])
+    w, m = shifted_window(gen, ages, 4)
+    for i, a in enumerate(ages.tolist()):
+        ws, ms = shifted_window(gen[i : i + 1], a, 4)
+        assert torch.equal(w[i], ws[0]) and torch.equal(m[i], ms[0])
+    assert not m[3].any() and torch.all(w[3] == 0)
+
+
+# --- training -----------------------------------------------------------------------------------
+def test_dual_checkpoint_loads_as_a_dual_policy(dual):
+    cfg = json.loads((dual["dual"] / "checkpoints" / "step-0000002" / "pretrained_model" / "config.json").read_text())
+    assert cfg["policy_type"] == "dual" and cfg["latency_max"] == K_G
+    p = from_pretrained(dual["dual"])
+    assert isinstance(p, DualPolicy) and p.k_g == K_G
+    assert p.specialist.config.specialist.latent_dim == p.generalist.latent_dim
+    assert "generalist.action" in p.specialist.stats
+    p.reset()
+    for i in range(4):
+        a = p.select_action(obs(i), "push the block")
+        assert a.shape == (4,) and np.isfinite(a).all()
+
+
+def test_cache_and_on_the_fly_train_the_same_model(dual, tmp_path):
+    def run(name, cache):
+        tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / name), steps=2, batch_size=4, save_every=2,
+                         logger="none", random_shift=0, overrides=dict(SPEC_TINY), generalist=str(dual["generalist_run"]),
+                         cache=cache, mixed_precision="no")
+        final = train_specialist(tc, progress=False)
+        return from_pretrained(final).specialist.model.state_dict()
+
+    a, b = run("cached", str(dual["cache"])), run("fly", None)
+    for k in a:  # the cache stores float16 latents: equal up to that rounding
+        torch.testing.assert_close(a[k], b[k], atol=2e-3, rtol=1e-2)
+
+
+def test_wrong_cache_or_generalist_is_refused(dual, tmp_path):
+    other = tmp_path / "other_gen"
+    import shutil
+
+    shutil.copytree(dual["generalist"], other)
+    (other / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes()[:-4] + b"\0\0\0\0")
+    tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, logger="none",
+                     overrides=dict(SPEC_TINY), generalist=str(other), cache=str(dual["cache"]))
+    with pytest.raises(ValueError, match="another generalist"):
+        train_specialist(tc, progress=False)
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(ValueError, match="cache needs generalist"):
+        TrainConfig(dataset="d", out="o", cache="c").validate()
+    with pytest.raises(ValueError, match="not the one this specialist was trained with"):
+        DualPolicy.from_pretrained(dual["dual"], generalist=other)
+
+
+# --- runtimes on simulated time -----------------------------------------------------------------
+def test_sync_runtime_ages_follow_the_blocking_schedule(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "sync", generalist_every=2)
+    for i in range(6):
+        rt.step(obs(i), "push the block")
+    assert [r.age for r in rt.records] == [0, 1, 0, 1, 0, 1]
+    assert [r.generalist_tick for r in rt.records] == [0, 0, 2, 2, 4, 4]
+
+
+def test_simulated_runtime_measures_age_and_drops_stale_actions(dual):
+    p = from_pretrained(dual["dual"])
+    # 0.12 s per generalist call at 20 Hz: each output lands 3 ticks after its observation.
+    rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.12, staleness_limit=100)
+    for i in range(10):
+        rt.step(obs(i), "push the block")
+    recs = rt.records
+    assert recs[0].age == 0  # the episode waits for its first plan
+    # tick 0 waits for its output; the next call starts at tick 1 and lands at tick 4, and so on
+    assert [r.generalist_tick for r in recs] == [0, 0, 0, 0, 1, 1, 1, 4, 4, 4]
+    assert [r.age for r in recs] == [0, 1, 2, 3, 3, 4, 5, 3, 4, 5]
+    assert all(r.window == max(0, K_G - r.age) for r in recs)
+    assert any(r.window == 0 for r in recs)  # age >= k_g: continued without generalist actions
+
+
+def test_staleness_limit_raises_a_fault_the_caller_can_handle(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=1.0, staleness_limit=5)
+    for i in range(6):  # ages 0..5: within the limit
+        rt.step(obs(i), "push the block")
+    with pytest.raises(StaleGeneralistError, match="6 ticks old .*limit 5.*hold position"):
+        rt.step(obs(6), "push the block")
+    rt.reset()
+    assert rt.step(obs(0), "push the block").shape == (4,)  # a new episode starts cleanly
