@@ -83,22 +83,40 @@ def cmd_eval(a: argparse.Namespace) -> None:
 
         torch.set_num_threads(a.threads)
     policy = from_pretrained(a.policy, device=a.device)
+    specialist = getattr(policy, "specialist", policy)  # a dual policy's specialist, or the policy
     if a.guidance_scale is not None:
-        if not hasattr(policy.config, "specialist"):
+        if not hasattr(specialist, "config") or not hasattr(specialist.config, "specialist"):
             raise ValueError("--guidance-scale applies to policies with a specialist")
-        policy.config.specialist.guidance_scale = a.guidance_scale
+        specialist.config.specialist.guidance_scale = a.guidance_scale
     if a.replan_every is not None:
         if not hasattr(policy, "replan_every"):
             raise ValueError("--replan-every applies to generalist-only policies")
         policy.replan_every = a.replan_every
+    dual_flags = (a.generalist_latency, a.staleness_limit, a.generalist_every)
+    if not hasattr(policy, "generalist_path"):
+        if a.runtime is not None or any(f is not None for f in dual_flags):
+            raise ValueError("--runtime, --generalist-latency, --staleness-limit and --generalist-every apply to dual policies")
+    else:
+        from ..runtime import RuntimePolicy, make_runtime
+
+        mode = a.runtime or "simulated"
+        if mode == "process":
+            raise ValueError("--runtime: evaluation in simulation uses 'simulated' (real latencies on simulated "
+                             "time) or 'sync'; 'process' is for robots (robodual serve) and bench dual")
+        policy = RuntimePolicy(policy, make_runtime(
+            policy, mode, control_hz=a.control_hz, staleness_limit=a.staleness_limit,
+            generalist_every=a.generalist_every, generalist_latency_s=a.generalist_latency,
+        ), mode)
     tasks = resolve_tasks(a.env, a.tasks)
     info = evaluate(
         policy, env_name=a.env, tasks=tasks, episodes=a.episodes, out=a.out,
         seeds=parse_seeds(a.seeds, a.episodes), instructions=load_instructions(a.instructions, tasks),
         max_steps=a.max_steps, videos=a.videos,
     )
-    print(json.dumps({"per_task": {t: v["pc_success"] for t, v in info["per_task"].items()},
-                      "overall": info["overall"]}, indent=2))
+    summary = {"per_task": {t: v["pc_success"] for t, v in info["per_task"].items()}, "overall": info["overall"]}
+    if "runtime" in info:
+        summary["runtime"] = {k: info["runtime"][k] for k in ("mode", "age_ticks", "generalist_ms", "specialist_ms")}
+    print(json.dumps(summary, indent=2))
 
 
 def cmd_bench_specialist(a: argparse.Namespace) -> None:
@@ -216,6 +234,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--guidance-scale", type=float, default=None, help="override the policy's guidance scale")
     e.add_argument("--replan-every", type=int, default=None,
                    help="generalist-only: execute this many actions of each chunk (1 = re-plan every step)")
+    e.add_argument("--runtime", choices=["simulated", "sync"], default=None,
+                   help="dual policies: 'simulated' (default): the generalist asynchronous on simulated time, its "
+                        "outputs arriving after their measured latency; 'sync': the paper's blocking loop")
+    e.add_argument("--control-hz", type=float, default=20.0, help="dual policies: control rate of simulated time")
+    e.add_argument("--generalist-latency", type=float, default=None,
+                   help="dual, simulated: a fixed generalist latency in seconds instead of the measured one "
+                        "(e.g. a 7B VLA's)")
+    e.add_argument("--staleness-limit", type=int, default=None,
+                   help="dual: ticks after which a stale generalist makes the robot hold (default 4 k_g)")
+    e.add_argument("--generalist-every", type=int, default=None, help="dual, sync: ticks between generalist calls")
     e.add_argument("--device", default="cpu")
     e.add_argument("--threads", type=int, default=None)
     e.set_defaults(fn=cmd_eval)

@@ -74,6 +74,15 @@ class RobotEnv(abc.ABC):
     def close(self) -> None:
         """Release simulator and renderer resources (idempotent)."""
 
+    def hold_action(self, last_action: np.ndarray | None) -> np.ndarray:
+        """The action that keeps the robot where it is, given the last one sent (None: none yet).
+
+        Default for absolute position targets: repeat the last target. Simulators with relative
+        (delta) actions override this."""
+        if last_action is None:
+            raise ValueError(f"{type(self).__name__}: no action to hold yet")
+        return np.asarray(last_action, dtype=np.float32)
+
     # ------------------------------------------------------------------ derived
     def feature_spec(self) -> dict[str, dict]:
         """LeRobot-style ``features`` dict for datasets recorded from this environment."""

@@ -285,6 +285,13 @@ class MetaWorldEnv(RobotEnv):
         info["step"] = self._t
         return self._observation(), float(reward), bool(terminated), bool(truncated), info
 
+    def hold_action(self, last_action: np.ndarray | None) -> np.ndarray:
+        """Actions are hand displacements + gripper effort: hold = no motion, same grip."""
+        a = np.zeros(self.action_dim, dtype=np.float32)
+        if last_action is not None:
+            a[-1] = float(np.asarray(last_action)[-1])
+        return a
+
     def expert_action(self, obs: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """Meta-World's scripted policy for the task, on the privileged full state of the
         current step (``obs`` is accepted for interface compatibility and not used)."""

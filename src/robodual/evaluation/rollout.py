@@ -11,6 +11,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..envs import IMAGE_KEY_PREFIX, make_env
+from ..runtime.dual_runtime import StaleGeneralistError
 from .video import write_video
 
 DEFAULT_EVAL_SEED_START = 100_000  # collection uses seeds from 0 upward
@@ -25,6 +26,7 @@ class EpisodeResult:
     sum_reward: float
     instruction: str
     video: str | None = None
+    held_ticks: int = 0  # ticks the policy raised a fault (stale generalist) and the robot held
 
 
 def parse_seeds(spec: str | None, n: int) -> list[int]:
@@ -82,10 +84,14 @@ def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record
     obs = env.reset(seed=seed)
     frames, total, success, steps = [], 0.0, False, 0
     video_key = policy.image_keys[0] if policy.image_keys else None
+    action, held = None, 0
     for steps in range(1, max_steps + 1):
         if record and video_key:
             frames.append(obs[video_key])
-        action = policy.select_action(obs, instruction)
+        try:
+            action = policy.select_action(obs, instruction)
+        except StaleGeneralistError:  # what a robot does on this fault: hold position
+            action, held = env.hold_action(action), held + 1
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
         total += float(reward)
         if info.get("success"):
@@ -95,7 +101,7 @@ def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record
             break
     if record and video_key:
         frames.append(obs[video_key])
-    return EpisodeResult(env.task, seed, success, steps, total, instruction), frames
+    return EpisodeResult(env.task, seed, success, steps, total, instruction, held_ticks=held), frames
 
 
 def evaluate(
@@ -112,7 +118,9 @@ def evaluate(
     videos: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`."""
+    """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`.
+
+    A policy with a `summary()` (a runtime) adds its timing summary under "runtime"."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = seeds if seeds is not None else parse_seeds(None, episodes)
@@ -142,6 +150,8 @@ def evaluate(
     bar.close()
     info = summarize(results, time.perf_counter() - t0)
     info["env"] = env_name
+    if hasattr(policy, "summary"):
+        info["runtime"] = policy.summary()
     tmp = out / ".eval_info.json.tmp"
     tmp.write_text(json.dumps(info, indent=2))
     tmp.replace(out / "eval_info.json")

@@ -53,6 +53,10 @@ class Generalist(nn.Module, abc.ABC):
             "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
         }
 
+    def warmup(self) -> None:
+        """Load whatever the first `generate` would load lazily (a runtime calls this before it
+        reports the generalist ready, so the first control tick does not wait for it)."""
+
     @abc.abstractmethod
     def save_pretrained(self, path) -> None:
         """Write config + weights (only what is not loadable from elsewhere, e.g. LoRA adapters)."""

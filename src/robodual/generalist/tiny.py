@@ -198,6 +198,9 @@ class TinyGeneralist(Generalist):
                 raise ValueError(f"text encoder has width {self._text.dim}, the config says text_dim={self.config.text_dim}")
         return self._text
 
+    def warmup(self) -> None:
+        self.encode_text(["warm up"])  # loads the text encoder (seconds) before the first real call
+
     def encode_text(self, instructions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         states, mask = self.text.encode(list(instructions))
         return states.to(self.device), mask.to(self.device)

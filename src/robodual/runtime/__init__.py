@@ -32,6 +32,7 @@ def make_runtime(
     specialist_threads: int | None = None,
     hang_timeout_s: float = 30.0,
     worker_spec: WorkerSpec | None = None,
+    first_output_timeout_s: float = 600.0,
 ) -> DualRuntime:
     """A DualRuntime for a DualPolicy. `worker_spec` replaces the generalist the process worker
     builds (default: the policy's generalist loaded from its directory)."""
@@ -51,7 +52,8 @@ def make_runtime(
     else:
         channel = SyncChannel(policy.generalist, generalist_every or policy.generalist_every)
     return DualRuntime(policy.specialist, channel, k_g=policy.k_g, staleness_limit=staleness_limit,
-                       period_s=period, specialist_threads=specialist_threads)
+                       period_s=period, specialist_threads=specialist_threads,
+                       first_output_timeout_s=first_output_timeout_s)
 
 
 class RuntimePolicy:

@@ -39,8 +39,9 @@ class GeneralistChannel(Protocol):
     def poll(self, tick: int) -> GeneralistResult | None:
         """The newest output completed by `tick` that was not returned before, or None."""
 
-    def wait(self, tick: int, timeout_s: float) -> GeneralistResult:
-        """Block until an output is available (start of an episode)."""
+    def wait(self, images: dict[str, np.ndarray], instruction: str, tick: int, timeout_s: float) -> GeneralistResult:
+        """Block until an output is available, submitting this observation as soon as the channel
+        can take it (the start of an episode: the robot waits for its first plan)."""
 
     def close(self) -> None: ...
 
@@ -89,10 +90,10 @@ class SimulatedChannel:
             return res
         return None
 
-    def wait(self, tick, timeout_s):
+    def wait(self, images, instruction, tick, timeout_s):
         if self._pending is None:
-            raise RuntimeError("wait: nothing was submitted")
-        res, self._pending = self._pending[1], None  # the robot waits for the first output
+            self.submit(images, instruction, tick)
+        res, self._pending = self._pending[1], None  # the robot waits for the output
         return res
 
     def reset(self) -> None:
@@ -131,11 +132,11 @@ class SyncChannel:
         res, self._ready = self._ready, None
         return res
 
-    def wait(self, tick, timeout_s):
-        res = self.poll(tick)
-        if res is None:
-            raise RuntimeError("wait: nothing was submitted")
-        return res
+    def wait(self, images, instruction, tick, timeout_s):
+        if self._ready is None:
+            self._last_tick = None
+            self.submit(images, instruction, tick)
+        return self.poll(tick)
 
     def reset(self) -> None:
         self._ready, self._last_tick = None, None

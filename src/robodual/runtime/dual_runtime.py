@@ -91,13 +91,15 @@ class DualRuntime:
         self.tick += 1
         if instruction != self.instruction:  # a new task: nothing of the old one may condition it
             self.instruction, self.latest = instruction, None
+        images = self._images(obs)
         self._take(self.channel.poll(tick))
-        if self.channel.idle:
-            self.channel.submit(self._images(obs), instruction, tick)
-            self._take(self.channel.poll(tick))
-        if self.latest is None and tick == 0:
+        waited = self.latest is None and tick == 0
+        if waited:
             # Episode start: the robot waits for the first plan rather than move unguided.
-            self._take(self.channel.wait(tick, self.first_output_timeout_s))
+            self._take(self.channel.wait(images, instruction, tick, self.first_output_timeout_s))
+        elif self.channel.idle:
+            self.channel.submit(images, instruction, tick)
+            self._take(self.channel.poll(tick))
         out: GeneralistOutput | None = self.latest.output if self.latest else None
         age = None if out is None else tick - out.tick
         if age is None or age > self.staleness_limit:

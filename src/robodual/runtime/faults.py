@@ -28,6 +28,10 @@ class FaultyGeneralist:
     def __getattr__(self, name):  # parameters(), config, ... of the real generalist
         return getattr(self.inner, name)
 
+    def warmup(self):
+        if hasattr(self.inner, "warmup"):
+            self.inner.warmup()
+
     def eval(self):
         self.inner.eval()
         return self

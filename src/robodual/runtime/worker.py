@@ -50,6 +50,8 @@ def _child_main(conn, spec: WorkerSpec) -> None:
         generalist = resolve_factory(spec.factory)(**kwargs)
         if hasattr(generalist, "eval"):
             generalist.eval()
+        if hasattr(generalist, "warmup"):
+            generalist.warmup()
         params = sum(p.numel() for p in generalist.parameters()) if hasattr(generalist, "parameters") else None
     except BaseException:
         conn.send(("error", None, "building the generalist failed:\n" + traceback.format_exc()))
@@ -190,12 +192,14 @@ class ProcessWorker:
             self._restart(tick, "hung", f"not ready after {self.startup_timeout_s} s")
         return newest
 
-    def wait(self, tick: int, timeout_s: float) -> GeneralistResult:
+    def wait(self, images, instruction, tick: int, timeout_s: float) -> GeneralistResult:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             res = self.poll(tick)
             if res is not None:
                 return res
+            if self.idle and images is not None:
+                self.submit(images, instruction, tick)
             time.sleep(0.002)
         raise TimeoutError(f"the generalist worker gave no output within {timeout_s} s")
 
@@ -211,7 +215,7 @@ class ProcessWorker:
         """Drop a call in flight for the previous episode (its output would be stale)."""
         if self._inflight is not None:
             try:
-                self.wait(0, self.hang_timeout_s)
+                self.wait(None, "", 0, self.hang_timeout_s)
             except TimeoutError:
                 pass
 

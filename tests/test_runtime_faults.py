@@ -1,0 +1,110 @@
+"""The generalist in a worker process: real asynchrony, and control that survives the worker
+crashing, hanging, failing or slowing down (each fault injected)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+from dual_fixtures import build_dual
+from helpers import CAM
+
+from robodual.policies.base import from_pretrained
+from robodual.runtime import ControlClock, ProcessWorker, StaleGeneralistError, WorkerSpec, make_runtime
+
+
+@pytest.fixture(scope="module")
+def dual(tmp_path_factory):
+    torch.manual_seed(0)
+    return build_dual(tmp_path_factory.mktemp("dual"))
+
+
+def obs(seed=0):
+    rng = np.random.default_rng(seed)
+    return {CAM: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8), "observation.state": rng.normal(size=4).astype(np.float32)}
+
+
+def faulty(dual, fault, at_call=2, slow_s=0.0, once_file=None):
+    return WorkerSpec("robodual.runtime.faults:faulty_generalist", dict(
+        inner="robodual.runtime.factories:load_generalist", inner_kwargs={"path": str(dual["generalist"])},
+        fault=fault, at_call=at_call, slow_s=slow_s, once_file=once_file,
+    ), threads=1)
+
+
+def run_ticks(rt, seconds, hz=50.0):
+    """Drive the runtime on a fixed-rate clock for `seconds`; returns the actions (control must never stop)."""
+    clock, actions, t_end = ControlClock(hz), [], time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        actions.append(rt.step(obs(len(actions)), "push the block"))
+        clock.wait()
+    return actions
+
+
+def test_worker_runs_beside_control_and_ages_are_measured(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
+                      worker_spec=faulty(dual, "none", slow_s=0.1))
+    try:
+        rt.channel.wait_ready(120)
+        actions = run_ticks(rt, 3.0)
+        assert all(a.shape == (4,) and np.isfinite(a).all() for a in actions)
+        recs = rt.records
+        used = sorted({r.generalist_tick for r in recs})
+        assert len(used) >= 3  # several generalist outputs arrived while control kept ticking
+        # each output is >= 0.1 s old when it arrives: at 50 Hz, never used at age 0 after the first
+        assert all(r.age >= 1 for r in recs if r.generalist_tick != 0)
+        assert all(r.age == r.tick - r.generalist_tick for r in recs)
+        assert {e.kind for e in rt.events} == {"started", "ready"}
+    finally:
+        rt.close()
+
+
+@pytest.mark.parametrize("fault", ["crash", "hang", "raise"])
+def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_path, fault):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000, hang_timeout_s=1.0,
+                      worker_spec=faulty(dual, fault, at_call=2, once_file=str(tmp_path / "once")))
+    try:
+        rt.channel.wait_ready(120)
+        actions = run_ticks(rt, 2.0)
+        deadline = time.monotonic() + 60  # wait for the replacement's first output, still ticking
+        while rt.channel.restarts == 0 or not any(
+                r.generalist_tick is not None and r.generalist_tick > 0 and r.tick > r.generalist_tick
+                for r in rt.records[-5:]):
+            actions += run_ticks(rt, 0.5)
+            assert time.monotonic() < deadline, [e.kind for e in rt.events]
+        kinds = [e.kind for e in rt.events]
+        expected = {"crash": "crashed", "hang": "hung", "raise": "error"}[fault]
+        assert expected in kinds and "restarted" in kinds, kinds
+        assert rt.channel.restarts == 1
+        assert all(np.isfinite(a).all() for a in actions)
+        # while the worker was down the ticks went on with ever older conditioning...
+        assert max(r.age for r in rt.records) > 5
+        # ...and after the restart fresh outputs arrived again
+        assert rt.records[-1].age < max(r.age for r in rt.records)
+    finally:
+        rt.close()
+
+
+def test_a_slow_worker_becomes_a_staleness_fault(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10, worker_spec=faulty(dual, "none", slow_s=2.0))
+    try:
+        rt.channel.wait_ready(120)
+        with pytest.raises(StaleGeneralistError, match="limit 10 ticks"):
+            run_ticks(rt, 5.0)
+        last = rt.records[-1]
+        assert last.age == 11
+        assert any(r.window == 0 for r in rt.records)  # past k_g it continued without generalist actions
+    finally:
+        rt.close()
+
+
+def test_a_worker_that_cannot_start_is_a_clear_error():
+    w = ProcessWorker(WorkerSpec("robodual.runtime.factories:load_generalist", {"path": "/nonexistent"}),
+                      max_startup_failures=2)
+    with pytest.raises(RuntimeError, match="failed 2 times before it was ready"):
+        w.wait_ready(120)
+    w.close()
