@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from dual_fixtures import K_G, SPEC_TINY, build_dual
+from dual_fixtures import K_G, SPEC_TINY
 from helpers import CAM
 
 from robodual.data.sampler import ChunkSampler
@@ -18,12 +18,6 @@ from robodual.policies.dual_policy import DualPolicy
 from robodual.runtime import StaleGeneralistError, make_runtime
 from robodual.training.config import TrainConfig
 from robodual.training.train_specialist import train_specialist
-
-
-@pytest.fixture(scope="module")
-def dual(tmp_path_factory):
-    torch.manual_seed(0)
-    return build_dual(tmp_path_factory.mktemp("dual"))
 
 
 def obs(seed=0):

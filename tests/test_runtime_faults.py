@@ -7,18 +7,10 @@ import time
 
 import numpy as np
 import pytest
-import torch
-from dual_fixtures import build_dual
 from helpers import CAM
 
 from robodual.policies.base import from_pretrained
 from robodual.runtime import ControlClock, ProcessWorker, StaleGeneralistError, WorkerSpec, make_runtime
-
-
-@pytest.fixture(scope="module")
-def dual(tmp_path_factory):
-    torch.manual_seed(0)
-    return build_dual(tmp_path_factory.mktemp("dual"))
 
 
 def obs(seed=0):

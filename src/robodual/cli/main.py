@@ -119,6 +119,39 @@ def cmd_eval(a: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def cmd_serve(a: argparse.Namespace) -> None:
+    from ..policies import from_pretrained
+    from ..server.server import PolicyServer, PolicyStepper
+
+    import torch
+
+    torch.set_num_threads(a.specialist_threads)
+    policy = from_pretrained(a.policy, device=a.device)
+    runtime = None
+    if hasattr(policy, "generalist_path"):
+        from ..runtime import make_runtime
+
+        runtime = make_runtime(policy, a.runtime, staleness_limit=a.staleness_limit,
+                               generalist_threads=a.generalist_threads, specialist_threads=a.specialist_threads,
+                               hang_timeout_s=a.hang_timeout)
+        if a.runtime == "process":
+            print("starting the generalist worker ...", flush=True)
+            runtime.channel.wait_ready(600)
+    token = a.token or os.environ.get("ROBODUAL_TOKEN") or None
+    server = PolicyServer(PolicyStepper(policy, runtime), host=a.host, port=a.port, token=token)
+    server.start()
+    print(f"serving {a.policy} on {server.url} ({'token required' if token else 'no token'}); Ctrl-C stops",
+          flush=True)
+    try:
+        server._thread.join()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+        if runtime is not None:
+            runtime.close()
+
+
 def cmd_bench_specialist(a: argparse.Namespace) -> None:
     from ..evaluation.bench import bench_specialist
 
@@ -220,6 +253,20 @@ def build_parser() -> argparse.ArgumentParser:
     cg.add_argument("--device", default="cpu")
     cg.add_argument("--threads", type=int, default=None)
     cg.set_defaults(fn=cmd_cache_generalist)
+
+    sv = sub.add_parser("serve", help="serve a policy to a robot over a websocket (msgpack messages)")
+    sv.add_argument("--policy", required=True, help="a training run or policy directory")
+    sv.add_argument("--host", default="127.0.0.1", help="interface to bind (default: localhost only)")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument("--token", default=None, help="shared token clients must send (default: $ROBODUAL_TOKEN)")
+    sv.add_argument("--runtime", choices=["process", "sync"], default="process",
+                    help="dual policies: the generalist in a worker process (default) or the blocking loop")
+    sv.add_argument("--generalist-threads", type=int, default=1, help="torch threads of the generalist worker")
+    sv.add_argument("--specialist-threads", type=int, default=1, help="torch threads of the control loop")
+    sv.add_argument("--staleness-limit", type=int, default=None, help="ticks (default 4 k_g)")
+    sv.add_argument("--hang-timeout", type=float, default=30.0, help="seconds before a silent worker is restarted")
+    sv.add_argument("--device", default="cpu")
+    sv.set_defaults(fn=cmd_serve)
 
     e = sub.add_parser("eval", help="roll out a policy in simulation")
     e.add_argument("--policy", required=True, help="a training run or policy directory")
