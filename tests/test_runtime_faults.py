@@ -100,3 +100,21 @@ def test_a_worker_that_cannot_start_is_a_clear_error():
     with pytest.raises(RuntimeError, match="failed 2 times before it was ready"):
         w.wait_ready(120)
     w.close()
+
+
+def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
+                      worker_spec=faulty(dual, "none", slow_s=0.5))
+    try:
+        rt.channel.wait_ready(120)
+        for i in range(3):
+            rt.step(obs(i), "push the block")  # tick 1 submitted a call that is still running
+        assert not rt.channel.idle
+        rt.reset()
+        t0 = time.monotonic()
+        rt.step(obs(0), "push the block")  # waits for a call of this episode, not the old one
+        assert rt.records[-1].episode == 1 and rt.records[-1].generalist_tick == 0 and rt.records[-1].age == 0
+        assert time.monotonic() - t0 > 0.5  # the old call finished, then a fresh one ran
+    finally:
+        rt.close()

@@ -19,9 +19,12 @@ def cmd_collect(a: argparse.Namespace) -> None:
     from ..envs import resolve_tasks
     from ..envs.collect import collect
 
+    from ..envs import env_module
+
     tasks = resolve_tasks(a.env, a.tasks)
+    cameras = _csv(a.cameras) if a.cameras else list(env_module(a.env).DEFAULT_CAMERAS)
     summary = collect(
-        a.env, tasks, a.episodes, image_size=a.image_size, cameras=_csv(a.cameras), out=a.out,
+        a.env, tasks, a.episodes, image_size=a.image_size, cameras=cameras, out=a.out,
         seed_start=a.seed_start, resume=a.resume, use_videos=not a.images,
     )
     print(json.dumps(summary, indent=2, default=str))
@@ -152,6 +155,15 @@ def cmd_serve(a: argparse.Namespace) -> None:
             runtime.close()
 
 
+def cmd_bench_dual(a: argparse.Namespace) -> None:
+    from ..evaluation.bench_dual import bench_dual
+
+    res = bench_dual(generalist=a.generalist, specialist_preset=a.preset, seconds=a.seconds,
+                     generalist_threads=a.generalist_threads, specialist_threads=a.specialist_threads,
+                     generalist_only_steps=a.generalist_only_steps)
+    print(json.dumps(res, indent=2 if not a.json else None))
+
+
 def cmd_bench_specialist(a: argparse.Namespace) -> None:
     from ..evaluation.bench import bench_specialist
 
@@ -187,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--tasks", required=True, help="comma list of task names, or mt10 / mt50")
     c.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
     c.add_argument("--image-size", type=int, default=64)
-    c.add_argument("--cameras", default="topview", help="comma list, e.g. topview,corner")
+    c.add_argument("--cameras", default=None,
+                   help="comma list, e.g. topview,corner (default: the env's, metaworld topview, aloha top)")
     c.add_argument("--out", required=True)
     c.add_argument("--seed-start", type=int, default=0)
     c.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
@@ -308,6 +321,16 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--threads", type=int, default=None)
     bg.add_argument("--json", action="store_true")
     bg.set_defaults(fn=cmd_bench_generalist)
+    bd = bsub.add_parser("dual", help="control rate of the dual system vs the generalist alone")
+    bd.add_argument("--generalist", default=None,
+                    help="a trained generalist (default: a ~300M-parameter timing configuration, random weights)")
+    bd.add_argument("--preset", choices=["paper", "cpu"], default="cpu", help="the specialist's preset")
+    bd.add_argument("--seconds", type=float, default=20.0, help="duration of the dual run")
+    bd.add_argument("--generalist-threads", type=int, default=1)
+    bd.add_argument("--specialist-threads", type=int, default=1)
+    bd.add_argument("--generalist-only-steps", type=int, default=3)
+    bd.add_argument("--json", action="store_true", help="one line of JSON")
+    bd.set_defaults(fn=cmd_bench_dual)
     return p
 
 

@@ -5,6 +5,7 @@ define
 
 * ``make_env(task, *, seed, cameras, image_size, **kwargs) -> RobotEnv``
 * ``resolve_tasks(spec) -> list[str]`` (canonical task names; ``ValueError`` for unknown ones)
+* ``DEFAULT_CAMERAS`` (what ``collect`` records when no cameras are given)
 * optionally ``instruction_for(task) -> str`` (the training instruction, used by ``collect``)
 
 Modules are imported lazily, so a simulator's dependencies are only needed when it is used.

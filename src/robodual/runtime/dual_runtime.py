@@ -60,10 +60,12 @@ class DualRuntime:
         if specialist_threads:
             torch.set_num_threads(int(specialist_threads))
         self.records: list[TickRecord] = []
+        self.episode = -1
         self.reset()
 
     # -- episode -------------------------------------------------------------------------------
     def reset(self) -> None:
+        self.episode += 1
         self.specialist.reset()
         if hasattr(self.channel, "reset"):
             self.channel.reset()
@@ -105,7 +107,7 @@ class DualRuntime:
         if age is None or age > self.staleness_limit:
             self.records.append(TickRecord(tick, 0.0, age, out.tick if out else None,
                                            self.latest.latency_s * 1e3 if self.latest else None, 0,
-                                           tick_ms=(time.perf_counter() - t_start) * 1e3))
+                                           tick_ms=(time.perf_counter() - t_start) * 1e3, episode=self.episode))
             raise StaleGeneralistError(tick, age, self.staleness_limit)
         t0 = time.perf_counter()
         action = self.specialist.select_action(obs, instruction, generalist=out, age=age)
@@ -115,6 +117,7 @@ class DualRuntime:
             tick=tick, specialist_ms=(t1 - t0) * 1e3, age=age, generalist_tick=out.tick,
             generalist_ms=self.latest.latency_s * 1e3, window=max(0, self.k_g - age),
             missed_deadline=bool(self.period_s is not None and tick_s > self.period_s), tick_ms=tick_s * 1e3,
+            episode=self.episode,
         ))
         return action
 

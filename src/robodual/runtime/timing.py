@@ -17,6 +17,7 @@ class TickRecord:
     window: int  # generalist actions left in the shifted window (0: continued without them)
     missed_deadline: bool = False  # the tick's work overran the control period
     tick_ms: float | None = None  # the tick's whole work (observation in -> action out)
+    episode: int = 0  # ticks restart at 0 each episode
 
 
 @dataclass
@@ -47,7 +48,7 @@ def summarize(records: list[TickRecord], events: list[WorkerEvent] | None = None
         "tick_ms": percentiles(r.tick_ms for r in records),
         # one entry per generalist call (many ticks use the same output)
         "generalist_ms": percentiles(
-            {r.generalist_tick: r.generalist_ms for r in records if r.generalist_ms is not None}.values()
+            {(r.episode, r.generalist_tick): r.generalist_ms for r in records if r.generalist_ms is not None}.values()
         ),
         "age_ticks": percentiles(ages),
         "ticks_without_generalist_actions": int(sum(r.window == 0 for r in records)),

@@ -98,6 +98,7 @@ class ProcessWorker:
         self.restarts = 0
         self._ctx = mp.get_context("spawn")  # never fork a process holding torch threads / CUDA
         self._seq = 0
+        self._discard_through = 0  # outputs of calls up to this number belong to a past episode
         self._proc = None
         self._start(tick=0, kind="started")
 
@@ -172,6 +173,8 @@ class ProcessWorker:
                     self.events.append(WorkerEvent("ready", tick, f"pid {payload.get('pid')}"))
                 elif kind == "output":
                     self._inflight = None
+                    if seq <= self._discard_through:
+                        continue
                     out = GeneralistOutput(
                         actions=torch.from_numpy(payload["actions"]), latents=torch.from_numpy(payload["latents"]),
                         latents_mask=torch.from_numpy(payload["latents_mask"]), tick=int(payload["tick"]),
@@ -193,11 +196,17 @@ class ProcessWorker:
         return newest
 
     def wait(self, images, instruction, tick: int, timeout_s: float) -> GeneralistResult:
+        """Block for an output. A call that raises here (e.g. the observation lacks the
+        generalist's camera) would raise again on every retry, so it is raised to the caller."""
         deadline = time.monotonic() + timeout_s
+        seen = len(self.events)
         while time.monotonic() < deadline:
             res = self.poll(tick)
             if res is not None:
                 return res
+            errors = [e for e in self.events[seen:] if e.kind == "error"]
+            if errors and images is not None:
+                raise RuntimeError(f"the generalist failed on this observation: {errors[0].detail}")
             if self.idle and images is not None:
                 self.submit(images, instruction, tick)
             time.sleep(0.002)
@@ -212,12 +221,9 @@ class ProcessWorker:
             time.sleep(0.01)
 
     def reset(self) -> None:
-        """Drop a call in flight for the previous episode (its output would be stale)."""
-        if self._inflight is not None:
-            try:
-                self.wait(None, "", 0, self.hang_timeout_s)
-            except TimeoutError:
-                pass
+        """A new episode: the output of a call still in flight will be dropped when it arrives
+        (its ticks count from another episode); control does not wait for it here."""
+        self._discard_through = self._seq
 
     def close(self) -> None:
         try:
