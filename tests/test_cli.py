@@ -77,3 +77,24 @@ def test_generalist_train_eval_cache_bench(tmp_path, capsys):
     # a generalist policy has no guidance to override
     assert main(["eval", "--policy", str(run), "--tasks", "handle-press", "--episodes", "1",
                  "--guidance-scale", "2", "--out", str(ev)]) == 2
+    # the dual system on top: train from the cache, evaluate through both runtimes, bench it
+    dual, dev = tmp_path / "dual", tmp_path / "dual_eval"
+    assert main(["train", "specialist", "--dataset", str(ds), "--generalist", str(run), "--cache", str(cache),
+                 "--steps", "2", "--batch-size", "4", "--out", str(dual), "--logger", "none",
+                 "--set", '{"layers": 1, "width": 32, "heads": 2}']) == 0
+    for mode in ("simulated", "sync"):
+        capsys.readouterr()
+        assert main(["eval", "--policy", str(dual), "--tasks", "handle-press", "--episodes", "1", "--max-steps", "4",
+                     "--runtime", mode, "--out", str(dev / mode)]) == 0
+        info = json.loads((dev / mode / "eval_info.json").read_text())
+        assert info["runtime"]["mode"] == mode and info["runtime"]["ticks"] == 4
+    # runtime flags on a policy without a generalist are refused
+    assert main(["eval", "--policy", str(run), "--tasks", "handle-press", "--episodes", "1",
+                 "--runtime", "sync", "--out", str(ev)]) == 2
+    capsys.readouterr()
+    assert main(["bench", "dual", "--generalist", str(run), "--seconds", "1", "--generalist-only-steps", "1",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["control_hz"] > 0 and res["generalist_only_hz"] > 0 and res["ticks"] > 0
+    assert res["ratio"] == pytest.approx(res["control_hz"] / res["generalist_only_hz"], rel=0.05, abs=0.06)
+    assert res["threads"] == {"generalist": 1, "specialist": 1, "alone": 2}

@@ -60,6 +60,10 @@ class SimulatedChannel:
     reaches the tick it was submitted at (the specialist of that tick runs concurrently).
     """
 
+    #: the generalist computes inside submit (on simulated time it would run beside control), so
+    #: the runtime leaves that time out of the tick's work
+    inline = True
+
     def __init__(self, generalist, period_s: float, latency_s: float | None = None, latency_scale: float = 1.0):
         if period_s <= 0:
             raise ValueError(f"control period must be > 0 s, got {period_s}")

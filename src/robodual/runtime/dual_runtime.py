@@ -94,6 +94,7 @@ class DualRuntime:
         if instruction != self.instruction:  # a new task: nothing of the old one may condition it
             self.instruction, self.latest = instruction, None
         images = self._images(obs)
+        t_channel = time.perf_counter()
         self._take(self.channel.poll(tick))
         waited = self.latest is None and tick == 0
         if waited:
@@ -102,6 +103,8 @@ class DualRuntime:
         elif self.channel.idle:
             self.channel.submit(images, instruction, tick)
             self._take(self.channel.poll(tick))
+        if getattr(self.channel, "inline", False):
+            t_start += time.perf_counter() - t_channel  # simulated: the generalist is not this tick's work
         out: GeneralistOutput | None = self.latest.output if self.latest else None
         age = None if out is None else tick - out.tick
         if age is None or age > self.staleness_limit:
