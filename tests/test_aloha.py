@@ -150,6 +150,26 @@ def test_transfer_cube_expert_lifts_then_hands_over():
         env.close()
 
 
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_expert_wrist_does_not_flip(task):
+    """Pointing down passes the wrist singularity (wrist_angle 0); the rolls must not spin by pi."""
+    env = _state_env(task)
+    try:
+        for seed in (0, 2):  # in plain damped least squares these flipped in opposite directions
+            env.reset(seed=seed)
+            actions = []
+            for _ in range(140):  # through the grasp
+                actions.append(env.expert_action())
+                env.step(actions[-1])
+            a = np.array(actions)
+            rolls = a[:, [3, 5, 10, 12]]  # forearm_roll, wrist_rotate of each arm
+            assert np.abs(rolls).max() < 0.5, (seed, np.abs(rolls).max(0))
+            joints = a[:, [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]]
+            assert np.abs(np.diff(joints, axis=0)).max() < 0.1
+    finally:
+        env.close()
+
+
 def test_insertion_expert_grasps_lifts_and_inserts():
     env = _state_env("insertion")
     try:

@@ -42,6 +42,15 @@ __all__ = [
 TCP_OFFSET = np.array([0.135, 0.0, 0.0])
 ARM_QPOS = {"left": slice(0, 6), "right": slice(8, 14)}
 ARM_ACTION = {"left": slice(0, 7), "right": slice(7, 14)}
+#: Joint weights and rest posture of the expert's IK (joint order: waist, shoulder, elbow,
+#: forearm_roll, wrist_angle, wrist_rotate).  Pointing a gripper down takes ``wrist_angle``
+#: from -0.3 through 0, where the two roll axes line up (a wrist singularity).  Plain damped
+#: least squares then spins forearm_roll and wrist_rotate by about pi in opposite directions
+#: within ~10 steps (the sign set by rounding noise, so it differs between episodes) and ends in
+#: the equivalent "flipped" wrist (rolls at +-pi, wrist_angle negated).  Weighting the rolls
+#: down and pulling them to 0 in the null space keeps them within a few tenths of a radian.
+ROLL_SCALE = np.array([1.0, 1.0, 1.0, 0.1, 1.0, 0.1])
+ROLL_REST = np.array([np.nan, np.nan, np.nan, 0.0, np.nan, 0.0])
 
 
 def _mj():
@@ -176,6 +185,9 @@ def solve_ik(
     damping: float = 1e-2,
     rot_weight: float = 0.3,
     strict: bool = True,
+    joint_scale=None,
+    rest=None,
+    rest_gain: float = 1.0,
 ) -> np.ndarray:
     """Joint positions (6) that put ``arm``'s TCP at ``pos`` with orientation ``rot``.
 
@@ -184,11 +196,19 @@ def solve_ik(
     clipped to their limits, starting from ``q0``.  Raises ``ValueError`` naming ``name``, the
     target and the residual when it does not converge within ``max_iter`` iterations
     (``strict=False``: return the best joint positions found instead).
+
+    ``joint_scale`` (6, optional) weights the joints (``dq = S J_S^+ e`` with ``J_S = J S``): a
+    joint with a small scale moves only where the others cannot do the job.  ``rest`` (6,
+    optional, NaN = free) pulls the joints toward a posture in the null space of the task
+    (``(I - J^+ J) rest_gain (rest - q)``).  Together they keep the arm out of the wrist flip
+    described at :data:`ROLL_SCALE`.
     """
     pos = np.asarray(pos, float)
     rot = np.asarray(rot, float)
     q = np.clip(np.asarray(q0, float).copy(), arm.lo, arm.hi)
     W = np.r_[np.ones(3), np.full(3, rot_weight)]
+    S = np.ones(6) if joint_scale is None else np.asarray(joint_scale, float)
+    rest = None if rest is None else np.asarray(rest, float)
     ep = er = np.inf
     for _ in range(max_iter):
         p, R = arm.fk(q)
@@ -199,7 +219,12 @@ def solve_ik(
             return q
         J = arm.jacobian(p) * W[:, None]
         e = np.r_[e_p, e_r] * W
-        dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
+        Js = J * S[None, :]
+        Jp = S[:, None] * (Js.T @ np.linalg.inv(Js @ Js.T + damping**2 * np.eye(6)))
+        dq = Jp @ e
+        if rest is not None:
+            pull = np.where(np.isnan(rest), 0.0, rest_gain * (np.nan_to_num(rest) - q))
+            dq = dq + (np.eye(6) - Jp @ J) @ pull
         n = np.abs(dq).max()
         if n > 0.2:
             dq *= 0.2 / n
@@ -271,7 +296,7 @@ class _Expert:
         for side, arm in self.arms.items():
             pos, rot, grip = self.plans[side].at(t + 1)  # target for the state after this step
             self.q[side] = solve_ik(arm, pos, rot, self.q[side], name=f"waypoint at step {t + 1}",
-                                   max_iter=30, strict=False)
+                                   max_iter=30, strict=False, joint_scale=ROLL_SCALE, rest=ROLL_REST)
             self.commanded[side] = (pos, rot)
             a[ARM_ACTION[side]] = np.r_[arm.gravity_command(self.q[side]), grip]
         return a
