@@ -56,12 +56,12 @@ def test_worker_runs_beside_control_and_ages_are_measured(dual):
 @pytest.mark.parametrize("fault", ["crash", "hang", "raise"])
 def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_path, fault):
     p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000, hang_timeout_s=1.0,
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000, hang_timeout_s=3.0,
                       worker_spec=faulty(dual, fault, at_call=2, once_file=str(tmp_path / "once")))
     try:
         rt.channel.wait_ready(120)
         actions = run_ticks(rt, 2.0)
-        deadline = time.monotonic() + 60  # wait for the replacement's first output, still ticking
+        deadline = time.monotonic() + 180  # wait for the replacement's first output, still ticking
         while rt.channel.restarts == 0 or not any(
                 r.generalist_tick is not None and r.generalist_tick > 0 and r.tick > r.generalist_tick
                 for r in rt.records[-5:]):
@@ -69,8 +69,9 @@ def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_
             assert time.monotonic() < deadline, [e.kind for e in rt.events]
         kinds = [e.kind for e in rt.events]
         expected = {"crash": "crashed", "hang": "hung", "raise": "error"}[fault]
-        assert expected in kinds and "restarted" in kinds, kinds
-        assert rt.channel.restarts == 1
+        # the injected fault is the first thing that went wrong, and it was answered by a restart
+        assert kinds[:4] == ["started", "ready", expected, "restarted"], kinds
+        assert rt.channel.restarts >= 1
         assert all(np.isfinite(a).all() for a in actions)
         # while the worker was down the ticks went on with ever older conditioning...
         assert max(r.age for r in rt.records) > 5

@@ -113,7 +113,7 @@ def bench_dual(
 
         # 2. the dual system, free-running, with the generalist decoding beside it
         torch.set_num_threads(specialist_threads)
-        runtime = DualRuntime(specialist, worker, k_g=k_g, staleness_limit=10**9)
+        runtime = DualRuntime(specialist, worker, k_g=k_g, image_keys=[image_key], staleness_limit=10**9)
         runtime.step(obs, instruction)  # tick 0 waits for a fresh output
         runtime.records.clear()
         t0 = time.perf_counter()

@@ -51,7 +51,8 @@ def make_runtime(
         channel = SimulatedChannel(policy.generalist, period, generalist_latency_s, latency_scale)
     else:
         channel = SyncChannel(policy.generalist, generalist_every or policy.generalist_every)
-    return DualRuntime(policy.specialist, channel, k_g=policy.k_g, staleness_limit=staleness_limit,
+    return DualRuntime(policy.specialist, channel, k_g=policy.k_g,
+                       image_keys=list(policy.generalist.config.image_keys), staleness_limit=staleness_limit,
                        period_s=period, specialist_threads=specialist_threads,
                        first_output_timeout_s=first_output_timeout_s)
 

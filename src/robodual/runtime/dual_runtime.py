@@ -22,7 +22,6 @@ import time
 import numpy as np
 import torch
 
-from ..envs.base import IMAGE_KEY_PREFIX
 from ..records import GeneralistOutput
 from .channels import GeneralistChannel, GeneralistResult
 from .timing import TickRecord, WorkerEvent, summarize
@@ -44,14 +43,17 @@ class DualRuntime:
         channel: GeneralistChannel,
         *,
         k_g: int,
+        image_keys: list[str],
         staleness_limit: int | None = None,
         period_s: float | None = None,
         specialist_threads: int | None = None,
         first_output_timeout_s: float = 600.0,
     ):
-        """specialist: a SpecialistPolicy trained with a generalist. staleness_limit: ticks
-        (default 4 k_g). period_s: the control period, for missed-deadline accounting."""
+        """specialist: a SpecialistPolicy trained with a generalist. image_keys: the cameras the
+        generalist reads (only those travel to it). staleness_limit: ticks (default 4 k_g).
+        period_s: the control period, for missed-deadline accounting."""
         self.specialist, self.channel, self.k_g = specialist, channel, int(k_g)
+        self.image_keys = list(image_keys)
         self.staleness_limit = int(staleness_limit if staleness_limit is not None else 4 * self.k_g)
         if self.staleness_limit < 0:
             raise ValueError(f"staleness_limit must be >= 0 ticks, got {self.staleness_limit}")
@@ -73,9 +75,11 @@ class DualRuntime:
         self.latest: GeneralistResult | None = None
         self.instruction: str | None = None
 
-    @staticmethod
-    def _images(obs: dict) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in obs.items() if k.startswith(IMAGE_KEY_PREFIX)}
+    def _images(self, obs: dict) -> dict[str, np.ndarray]:
+        missing = [k for k in self.image_keys if k not in obs]
+        if missing:
+            raise KeyError(f"observation is missing {missing}; the generalist needs {self.image_keys}")
+        return {k: np.asarray(obs[k]) for k in self.image_keys}
 
     def _take(self, res: GeneralistResult | None) -> None:
         if res is not None and (self.latest is None or res.output.tick >= self.latest.output.tick):
