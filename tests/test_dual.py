@@ -140,3 +140,17 @@ def test_staleness_limit_raises_a_fault_the_caller_can_handle(dual):
         rt.step(obs(6), "push the block")
     rt.reset()
     assert rt.step(obs(0), "push the block").shape == (4,)  # a new episode starts cleanly
+
+
+@pytest.mark.parametrize("switch", ["use_latents", "use_generalist_actions", "use_proprio", "use_sensors"])
+def test_each_condition_can_be_switched_off(dual, tmp_path, switch):
+    tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, batch_size=4, save_every=1,
+                     logger="none", random_shift=0, overrides={**SPEC_TINY, switch: False},
+                     generalist=str(dual["generalist_run"]), cache=str(dual["cache"]))
+    p = from_pretrained(train_specialist(tc, progress=False))
+    assert getattr(p.specialist.config.specialist, switch) is False
+    names = {n.split(".")[0] for n, _ in p.specialist.model.named_parameters()}
+    if switch == "use_latents":
+        assert not any("latent" in n for n in names)
+    p.reset()
+    assert np.isfinite(p.select_action(obs(0), "push the block")).all()
