@@ -158,3 +158,13 @@ def test_robodual_serve_with_the_generalist_in_a_worker_process(dual):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_the_client_needs_neither_torch_nor_the_models():
+    import subprocess
+    import sys
+
+    code = ("import sys; from robodual.server.client import PolicyClient; "
+            "print(sorted(m for m in sys.modules if m in ('torch', 'transformers', 'diffusers')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
