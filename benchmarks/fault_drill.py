@@ -21,7 +21,8 @@ from robodual.policies.base import from_pretrained
 from robodual.runtime import ControlClock, StaleGeneralistError, WorkerSpec, make_runtime
 
 
-def drill(policy, fault: str, slow_s: float, hz: float, seconds: float, at_call: int, hang_timeout_s: float) -> dict:
+def drill(policy, fault: str, slow_s: float, hz: float, seconds: float, at_call: int, hang_timeout_s: float,
+          standby: bool = False) -> dict:
     rng = np.random.default_rng(0)
     s = policy.image_size
     obs = {k: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for k in policy.image_keys}
@@ -29,9 +30,13 @@ def drill(policy, fault: str, slow_s: float, hz: float, seconds: float, at_call:
     spec = WorkerSpec("robodual.runtime.faults:faulty_generalist", dict(
         inner="robodual.runtime.factories:load_generalist", inner_kwargs={"path": policy.generalist_path},
         fault=fault, at_call=at_call, slow_s=slow_s, once_file=tempfile.mktemp(prefix="robodual-fault-")), threads=1)
-    rt = make_runtime(policy, "process", control_hz=hz, hang_timeout_s=hang_timeout_s, worker_spec=spec)
+    rt = make_runtime(policy, "process", control_hz=hz, hang_timeout_s=hang_timeout_s, worker_spec=spec,
+                      standby=standby)
     try:
         rt.channel.wait_ready(600)
+        while standby and not (rt.channel._spare and rt.channel._spare[2]):  # let the standby load
+            rt.channel.poll(0)
+            time.sleep(0.05)
         clock, stale, t0 = ControlClock(hz), 0, time.monotonic()
         while time.monotonic() - t0 < seconds:
             try:
@@ -60,11 +65,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--hang-timeout", type=float, default=2.0)
     ap.add_argument("--slow", type=float, default=1.0, help="seconds added to every call in the slow drill")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the control loop")
+    ap.add_argument("--standby", action="store_true", help="with a standby worker")
+    ap.add_argument("--faults", default="crash,hang,raise,slow")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     policy = from_pretrained(args.policy)
-    for fault, slow in [("crash", 0.0), ("hang", 0.0), ("raise", 0.0), ("none", args.slow)]:
-        print(json.dumps(drill(policy, fault, slow, args.hz, args.seconds, args.at_call, args.hang_timeout)), flush=True)
+    for name in args.faults.split(","):
+        fault, slow = ("none", args.slow) if name == "slow" else (name, 0.0)
+        res = drill(policy, fault, slow, args.hz, args.seconds, args.at_call, args.hang_timeout, args.standby)
+        print(json.dumps({"standby": args.standby, **res}), flush=True)
 
 
 if __name__ == "__main__":

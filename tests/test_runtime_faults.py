@@ -119,3 +119,28 @@ def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
         assert time.monotonic() - t0 > 0.5  # the old call finished, then a fresh one ran
     finally:
         rt.close()
+
+
+def test_a_standby_worker_takes_over_at_once(dual, tmp_path):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
+                      hang_timeout_s=3.0, standby=True,
+                      worker_spec=faulty(dual, "crash", at_call=3, once_file=str(tmp_path / "once")))
+    try:
+        rt.channel.wait_ready(120)
+        deadline = time.monotonic() + 120
+        while rt.channel._spare is None or not rt.channel._spare[2]:  # the standby has loaded
+            rt.channel.poll(0)
+            time.sleep(0.05)
+            assert time.monotonic() < deadline
+        run_ticks(rt, 2.0)
+        kinds = [e.kind for e in rt.events]
+        assert kinds[:4] == ["started", "ready", "crashed", "restarted"], kinds
+        assert "took over" in rt.events[3].detail
+        crash_tick = rt.events[2].tick
+        after = [r for r in rt.records if r.tick > crash_tick + 5]
+        # the standby answered within a few ticks instead of after a model load (seconds)
+        assert after and max(r.age for r in after) < 50, max(r.age for r in after)
+        assert rt.channel._spare is not None  # and a new standby is on its way
+    finally:
+        rt.close()

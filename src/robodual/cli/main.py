@@ -136,7 +136,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
 
         runtime = make_runtime(policy, a.runtime, staleness_limit=a.staleness_limit,
                                generalist_threads=a.generalist_threads, specialist_threads=a.specialist_threads,
-                               hang_timeout_s=a.hang_timeout)
+                               hang_timeout_s=a.hang_timeout, standby=a.standby)
         if a.runtime == "process":
             print("starting the generalist worker ...", flush=True)
             runtime.channel.wait_ready(600)
@@ -278,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--specialist-threads", type=int, default=1, help="torch threads of the control loop")
     sv.add_argument("--staleness-limit", type=int, default=None, help="ticks (default 4 k_g)")
     sv.add_argument("--hang-timeout", type=float, default=30.0, help="seconds before a silent worker is restarted")
+    sv.add_argument("--standby", action="store_true",
+                    help="keep a second generalist worker loaded to take over at once after a fault (2x memory)")
     sv.add_argument("--device", default="cpu")
     sv.set_defaults(fn=cmd_serve)
 

@@ -33,6 +33,7 @@ def make_runtime(
     hang_timeout_s: float = 30.0,
     worker_spec: WorkerSpec | None = None,
     first_output_timeout_s: float = 600.0,
+    standby: bool = False,
 ) -> DualRuntime:
     """A DualRuntime for a DualPolicy. `worker_spec` replaces the generalist the process worker
     builds (default: the policy's generalist loaded from its directory)."""
@@ -46,7 +47,7 @@ def make_runtime(
             "robodual.runtime.factories:load_generalist", {"path": policy.generalist_path},
             threads=generalist_threads or 1, device=str(policy.device),
         )
-        channel = ProcessWorker(spec, hang_timeout_s=hang_timeout_s)
+        channel = ProcessWorker(spec, hang_timeout_s=hang_timeout_s, standby=standby)
     elif mode == "simulated":
         channel = SimulatedChannel(policy.generalist, period, generalist_latency_s, latency_scale)
     else:

@@ -86,8 +86,12 @@ class ProcessWorker:
     """A `GeneralistChannel` backed by a worker process, restarted after a crash or hang."""
 
     def __init__(self, spec: WorkerSpec, *, hang_timeout_s: float = 30.0, startup_timeout_s: float = 600.0,
-                 max_startup_failures: int = 3):
+                 max_startup_failures: int = 3, standby: bool = False):
+        """standby: keep a second, loaded worker ready to take over at once after a fault
+        (recovery in ticks instead of a model load; costs a second copy of the generalist)."""
         self.spec = spec
+        self.standby = bool(standby)
+        self._spare = None  # (process, pipe, ready) of the standby worker
         # A worker that dies before it is ready is misconfigured (bad path, no memory), not
         # unlucky: after this many such failures in a row, poll raises instead of retrying.
         self.max_startup_failures = int(max_startup_failures)
@@ -101,18 +105,54 @@ class ProcessWorker:
         self._discard_through = 0  # outputs of calls up to this number belong to a past episode
         self._proc = None
         self._start(tick=0, kind="started")
+        if self.standby:
+            self._start_spare()
 
     # -- process management --------------------------------------------------------------------
-    def _start(self, tick: int, kind: str) -> None:
+    def _spawn(self):
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(target=_child_main, args=(child, self.spec), daemon=True,
                                  name="robodual-generalist")
         proc.start()
         child.close()
-        self._proc, self._conn = proc, parent
+        return proc, parent
+
+    def _start(self, tick: int, kind: str) -> None:
+        self._proc, self._conn = self._spawn()
         self._ready, self._started_at = False, time.monotonic()
         self._inflight: tuple[int, int, float] | None = None  # (seq, tick, wall start)
-        self.events.append(WorkerEvent(kind, tick, f"pid {proc.pid}"))
+        self.events.append(WorkerEvent(kind, tick, f"pid {self._proc.pid}"))
+
+    def _start_spare(self) -> None:
+        proc, conn = self._spawn()
+        self._spare = [proc, conn, False]
+
+    def _poll_spare(self) -> None:
+        if self._spare is None:
+            return
+        proc, conn, _ = self._spare
+        try:
+            while conn.poll():
+                kind, _, _ = conn.recv()
+                if kind == "ready":
+                    self._spare[2] = True
+                elif kind == "error":
+                    raise EOFError
+        except (EOFError, OSError):
+            proc.kill()
+            self._spare = None  # a new one is started at the next restart
+
+    def _take_over(self, tick: int) -> bool:
+        """Make the ready standby the active worker; False if there is none."""
+        self._poll_spare()
+        if self._spare is None or not self._spare[2] or not self._spare[0].is_alive():
+            return False
+        self._proc, self._conn, _ = self._spare
+        self._spare = None
+        self._ready, self._started_at, self._inflight = True, time.monotonic(), None
+        self.events.append(WorkerEvent("restarted", tick, f"standby pid {self._proc.pid} took over"))
+        self._start_spare()
+        return True
 
     def _kill(self) -> None:
         if self._proc is not None and self._proc.is_alive():
@@ -135,7 +175,11 @@ class ProcessWorker:
                     f"the generalist worker failed {self._startup_failures} times before it was ready: {detail}"
                 )
         self.restarts += 1
+        if self.standby and self._take_over(tick):
+            return
         self._start(tick, "restarted")
+        if self.standby and self._spare is None:
+            self._start_spare()
 
     @property
     def alive(self) -> bool:
@@ -165,6 +209,7 @@ class ProcessWorker:
 
     def poll(self, tick) -> GeneralistResult | None:
         newest = None
+        self._poll_spare()
         try:
             while self._conn.poll():
                 kind, seq, payload = self._conn.recv()
@@ -226,6 +271,10 @@ class ProcessWorker:
         self._discard_through = self._seq
 
     def close(self) -> None:
+        if self._spare is not None:
+            self._spare[0].kill()
+            self._spare[0].join(timeout=5)
+            self._spare = None
         try:
             self._conn.send(None)
         except (OSError, EOFError, BrokenPipeError):
