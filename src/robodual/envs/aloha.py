@@ -28,14 +28,13 @@ and turns them into joint targets with damped-least-squares inverse kinematics.
 
 from __future__ import annotations
 
-import atexit
 import importlib.util
-import weakref
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from robodual.envs.rendering import FastRenderer
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
 
 __all__ = [
@@ -139,18 +138,6 @@ def sample_scene(task: str, seed: int) -> np.ndarray:
     return np.concatenate([peg, quat, socket, quat])
 
 
-_LIVE_ENVS: "weakref.WeakSet[AlohaEnv]" = weakref.WeakSet()
-_ATEXIT_REGISTERED = False
-
-
-def _close_live_envs() -> None:
-    for env in list(_LIVE_ENVS):
-        try:
-            env.close()
-        except Exception:  # pragma: no cover
-            pass
-
-
 class AlohaEnv(RobotEnv):
     """One ALOHA task (``transfer_cube`` or ``insertion``) with fast rendering and an IK expert.
 
@@ -206,10 +193,7 @@ class AlohaEnv(RobotEnv):
         self.model = mujoco.MjModel.from_xml_path(str(assets_dir() / _XML[self.task]))
         self.data = mujoco.MjData(self.model)
         m = self.model
-        m.vis.quality.offsamples = 0
-        m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.image_size)
-        m.vis.global_.offheight = max(int(m.vis.global_.offheight), self.image_size)
-        self._renderer: Any = None
+        self._renderer = FastRenderer(m, self.image_size)
         self._geom_names = [m.geom(i).name for i in range(m.ngeom)]
         self._reward_ids = self._contact_ids()
 
@@ -221,7 +205,6 @@ class AlohaEnv(RobotEnv):
         self._first_success: int | None = None
         self._done = True
         self._closed = False
-        _LIVE_ENVS.add(self)
 
     # ------------------------------------------------------------------ task logic (gym-aloha)
     def _contact_ids(self) -> dict[str, Any]:
@@ -294,24 +277,9 @@ class AlohaEnv(RobotEnv):
         self.data.ctrl[:] = np.concatenate([a[0:6], [gl, -gl], a[7:13], [gr, -gr]])
 
     # ------------------------------------------------------------------ rendering
-    def _ensure_renderer(self):
-        global _ATEXIT_REGISTERED
-        if self._renderer is None:
-            mj = self._mujoco
-            r = mj.Renderer(self.model, self.image_size, self.image_size)
-            for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-                r.scene.flags[getattr(mj.mjtRndFlag, flag)] = 0
-            self._renderer = r
-            if not _ATEXIT_REGISTERED:
-                atexit.register(_close_live_envs)
-                _ATEXIT_REGISTERED = True
-        return self._renderer
-
     def render(self, camera: str) -> np.ndarray:
         """``uint8 (S, S, 3)`` image of ``camera`` in the current state."""
-        r = self._ensure_renderer()
-        r.update_scene(self.data, camera=camera)
-        return np.ascontiguousarray(r.render(), dtype=np.uint8)
+        return self._renderer.render(self.data, camera)
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {image_key(cam): self.render(cam) for cam in self.camera_names}
@@ -386,13 +354,7 @@ class AlohaEnv(RobotEnv):
         if self._closed:
             return
         self._closed = True
-        if self._renderer is not None:
-            try:
-                self._renderer.close()
-            except Exception:  # pragma: no cover
-                pass
-            self._renderer = None
-        _LIVE_ENVS.discard(self)
+        self._renderer.close()
 
     def __del__(self):  # pragma: no cover - GC order dependent
         try:

@@ -24,13 +24,12 @@ Design notes (measured on metaworld 3.1.1 / mujoco 3.3.0, CPU-only, EGL/llvmpipe
 
 from __future__ import annotations
 
-import atexit
 import warnings
-import weakref
 from typing import Any
 
 import numpy as np
 
+from robodual.envs.rendering import FastRenderer
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
 from robodual.envs.instructions import instruction_for
 
@@ -104,20 +103,6 @@ def resolve_tasks(spec: str | list[str]) -> list[str]:
     return out
 
 
-# Live renderers are closed before MuJoCo's EGL display is terminated at interpreter exit
-# (otherwise Renderer.__del__ prints EGL errors at shutdown).
-_LIVE_ENVS: "weakref.WeakSet[MetaWorldEnv]" = weakref.WeakSet()
-_ATEXIT_REGISTERED = False
-
-
-def _close_live_envs() -> None:
-    for env in list(_LIVE_ENVS):
-        try:
-            env.close()
-        except Exception:  # pragma: no cover - best effort at shutdown
-            pass
-
-
 class MetaWorldEnv(RobotEnv):
     """One Meta-World v3 task with image observations and the task's scripted expert.
 
@@ -186,11 +171,7 @@ class MetaWorldEnv(RobotEnv):
         self._policy = ENV_POLICY_MAP[self.task + "-v3"]()
         self.fps = int(round(1.0 / env.dt))  # 80 Hz: 5 substeps of 2.5 ms
 
-        model = env.model
-        model.vis.quality.offsamples = 0
-        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.image_size)
-        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.image_size)
-        self._renderer: Any = None
+        self._renderer = FastRenderer(env.model, self.image_size)
         self._flip: dict[str, bool] = {}
 
         self._pending_seed: int | None = int(seed)
@@ -199,22 +180,8 @@ class MetaWorldEnv(RobotEnv):
         self._first_success: int | None = None
         self._done = True
         self._closed = False
-        _LIVE_ENVS.add(self)
 
     # ------------------------------------------------------------------ rendering
-    def _ensure_renderer(self):
-        global _ATEXIT_REGISTERED
-        if self._renderer is None:
-            mj = self._mujoco
-            r = mj.Renderer(self._env.model, self.image_size, self.image_size)
-            for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
-                r.scene.flags[getattr(mj.mjtRndFlag, flag)] = 0
-            self._renderer = r
-            if not _ATEXIT_REGISTERED:  # after MuJoCo registered its EGL teardown -> runs first
-                atexit.register(_close_live_envs)
-                _ATEXIT_REGISTERED = True
-        return self._renderer
-
     def camera_upside_down(self, camera: str) -> bool:
         """Whether ``camera``'s image "up" axis points toward the floor (then it is rotated)."""
         if camera not in self._flip:
@@ -224,12 +191,8 @@ class MetaWorldEnv(RobotEnv):
 
     def render(self, camera: str) -> np.ndarray:
         """``uint8 (S, S, 3)`` image of ``camera`` in the current state, upright."""
-        r = self._ensure_renderer()
-        r.update_scene(self._env.data, camera=camera)
-        img = r.render()
-        if self.camera_upside_down(camera):
-            img = img[::-1, ::-1]
-        return np.ascontiguousarray(img, dtype=np.uint8)
+        img = self._renderer.render(self._env.data, camera)
+        return np.ascontiguousarray(img[::-1, ::-1]) if self.camera_upside_down(camera) else img
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {image_key(cam): self.render(cam) for cam in self.camera_names}
@@ -307,17 +270,11 @@ class MetaWorldEnv(RobotEnv):
         if self._closed:
             return
         self._closed = True
-        if self._renderer is not None:
-            try:
-                self._renderer.close()
-            except Exception:  # pragma: no cover
-                pass
-            self._renderer = None
+        self._renderer.close()
         try:
             self._env.close()
         except Exception:  # pragma: no cover
             pass
-        _LIVE_ENVS.discard(self)
 
     def __del__(self):  # pragma: no cover - GC order dependent
         try:

@@ -1,0 +1,65 @@
+"""Fast offscreen rendering shared by the MuJoCo simulators.
+
+One `mujoco.Renderer` per environment, created on first use, at the requested size with
+multisampling, shadows, reflections and skybox off (several times faster on CPU than MuJoCo's
+defaults). Live renderers are closed before MuJoCo's EGL display is torn down at interpreter
+exit (otherwise Renderer.__del__ prints EGL errors at shutdown).
+"""
+
+from __future__ import annotations
+
+import atexit
+import weakref
+
+import numpy as np
+
+_LIVE: "weakref.WeakSet[FastRenderer]" = weakref.WeakSet()
+_ATEXIT_REGISTERED = False
+
+
+def _close_live() -> None:
+    for r in list(_LIVE):
+        try:
+            r.close()
+        except Exception:  # pragma: no cover - best effort at shutdown
+            pass
+
+
+class FastRenderer:
+    def __init__(self, model, size: int):
+        import mujoco
+
+        self._mujoco, self.model, self.size = mujoco, model, int(size)
+        model.vis.quality.offsamples = 0  # no multisampling
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.size)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.size)
+        self._renderer = None
+        _LIVE.add(self)
+
+    def _ensure(self):
+        global _ATEXIT_REGISTERED
+        if self._renderer is None:
+            mj = self._mujoco
+            r = mj.Renderer(self.model, self.size, self.size)
+            for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
+                r.scene.flags[getattr(mj.mjtRndFlag, flag)] = 0
+            self._renderer = r
+            if not _ATEXIT_REGISTERED:  # after MuJoCo registered its EGL teardown -> runs first
+                atexit.register(_close_live)
+                _ATEXIT_REGISTERED = True
+        return self._renderer
+
+    def render(self, data, camera: str) -> np.ndarray:
+        """``uint8 (S, S, 3)`` image of ``camera`` in state ``data``."""
+        r = self._ensure()
+        r.update_scene(data, camera=camera)
+        return np.ascontiguousarray(r.render(), dtype=np.uint8)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            try:
+                self._renderer.close()
+            except Exception:  # pragma: no cover
+                pass
+            self._renderer = None
+        _LIVE.discard(self)
