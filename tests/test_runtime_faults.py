@@ -25,6 +25,14 @@ def faulty(dual, fault, at_call=2, slow_s=0.0, once_file=None):
     ), threads=1)
 
 
+def process_runtime(dual, spec, staleness_limit=10_000, **kw):
+    """The tiny dual policy at 50 Hz with its generalist in a worker built from `spec`, ready."""
+    rt = make_runtime(from_pretrained(dual["dual"]), "process", control_hz=50, first_output_timeout_s=120,
+                      staleness_limit=staleness_limit, worker_spec=spec, **kw)
+    rt.channel.wait_ready(120)
+    return rt
+
+
 def run_ticks(rt, seconds, hz=50.0):
     """Drive the runtime on a fixed-rate clock for `seconds`; returns the actions (control must never stop)."""
     clock, actions, t_end = ControlClock(hz), [], time.monotonic() + seconds
@@ -35,11 +43,8 @@ def run_ticks(rt, seconds, hz=50.0):
 
 
 def test_worker_runs_beside_control_and_ages_are_measured(dual):
-    p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
-                      worker_spec=faulty(dual, "none", slow_s=0.1))
+    rt = process_runtime(dual, faulty(dual, "none", slow_s=0.1))
     try:
-        rt.channel.wait_ready(120)
         actions = run_ticks(rt, 3.0)
         assert all(a.shape == (4,) and np.isfinite(a).all() for a in actions)
         recs = rt.records
@@ -55,11 +60,8 @@ def test_worker_runs_beside_control_and_ages_are_measured(dual):
 
 @pytest.mark.parametrize("fault", ["crash", "hang", "raise"])
 def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_path, fault):
-    p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000, hang_timeout_s=3.0,
-                      worker_spec=faulty(dual, fault, at_call=2, once_file=str(tmp_path / "once")))
+    rt = process_runtime(dual, faulty(dual, fault, at_call=2, once_file=str(tmp_path / "once")), hang_timeout_s=3.0)
     try:
-        rt.channel.wait_ready(120)
         actions = run_ticks(rt, 2.0)
         deadline = time.monotonic() + 180  # wait for the replacement's first output, still ticking
         while rt.channel.restarts == 0 or not any(
@@ -82,10 +84,8 @@ def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_
 
 
 def test_a_slow_worker_becomes_a_staleness_fault(dual):
-    p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10, worker_spec=faulty(dual, "none", slow_s=2.0))
+    rt = process_runtime(dual, faulty(dual, "none", slow_s=2.0), staleness_limit=10)
     try:
-        rt.channel.wait_ready(120)
         with pytest.raises(StaleGeneralistError, match="limit 10 ticks"):
             run_ticks(rt, 5.0)
         last = rt.records[-1]
@@ -104,11 +104,8 @@ def test_a_worker_that_cannot_start_is_a_clear_error():
 
 
 def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
-    p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
-                      worker_spec=faulty(dual, "none", slow_s=0.5))
+    rt = process_runtime(dual, faulty(dual, "none", slow_s=0.5))
     try:
-        rt.channel.wait_ready(120)
         for i in range(3):
             rt.step(obs(i), "push the block")  # tick 1 submitted a call that is still running
         assert not rt.channel.idle
@@ -122,12 +119,9 @@ def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
 
 
 def test_a_standby_worker_takes_over_at_once(dual, tmp_path):
-    p = from_pretrained(dual["dual"])
-    rt = make_runtime(p, "process", control_hz=50, first_output_timeout_s=120, staleness_limit=10_000,
-                      hang_timeout_s=3.0, standby=True,
-                      worker_spec=faulty(dual, "crash", at_call=3, once_file=str(tmp_path / "once")))
+    rt = process_runtime(dual, faulty(dual, "crash", at_call=3, once_file=str(tmp_path / "once")),
+                         hang_timeout_s=3.0, standby=True)
     try:
-        rt.channel.wait_ready(120)
         deadline = time.monotonic() + 120
         while rt.channel._spare is None or not rt.channel._spare[2]:  # the standby has loaded
             rt.channel.poll(0)
