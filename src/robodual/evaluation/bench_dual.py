@@ -23,7 +23,6 @@ import time
 import numpy as np
 import torch
 
-from ..data.stats import NormStats
 from ..envs.base import STATE_KEY
 from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
 from ..runtime.dual_runtime import DualRuntime
@@ -31,15 +30,10 @@ from ..runtime.factories import TIMING_CONFIG, timing_generalist
 from ..runtime.timing import percentiles
 from ..runtime.worker import ProcessWorker, WorkerSpec
 from ..specialist.configuration import preset as make_preset
-from .bench import _cpu_name
+from .bench import _cpu_name, _stats
 
 IMAGE_KEY = "observation.images.rgb"
 PROPRIO_DIM = 8
-
-
-def _stats(dim: int) -> NormStats:
-    z = np.zeros(dim)
-    return NormStats(mean=z, std=z + 1, min=z - 1, max=z + 1)
 
 
 def _specialist(preset: str, action_dim: int, latent_dim: int, image_key: str, seed: int = 0) -> SpecialistPolicy:

@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..generalist.base import Generalist, backend_module
+from ..generalist.base import Generalist
 from ..generalist.fingerprint import generalist_fingerprint
 from ..records import GeneralistOutput
-from .base import read_policy_config, resolve_policy_dir
+from .base import resolve_policy_dir
+from .generalist_policy import GeneralistPolicy
 from .specialist_policy import SpecialistPolicy
 
 
@@ -98,6 +99,5 @@ class DualPolicy:
                     f"generalist {gpath} is not the one this specialist was trained with (fingerprint {fp}, "
                     f"expected {cfg.generalist_fingerprint}); pass the original generalist"
                 )
-        raw = read_policy_config(gpath)
-        gen = backend_module(raw.get("backend", "tiny")).MODEL_CLASS.from_pretrained(gpath, device=device)
+        gen = GeneralistPolicy.from_pretrained(gpath, device=device).generalist
         return cls(specialist, gen.eval(), gpath, generalist_every=generalist_every)

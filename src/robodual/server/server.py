@@ -110,48 +110,57 @@ class PolicyServer:
         ws.send(pack(msg))
 
     def _handle(self, ws) -> None:
-        if not self._session.acquire(blocking=False):
-            try:
-                ws.recv(timeout=10)
-                self._reply(ws, {"type": "busy", "message": "this policy is serving another robot session"})
-            except (ConnectionClosed, TimeoutError):
-                pass
-            ws.close()
-            return
         try:
-            self._session_loop(ws)
-        except ConnectionClosed:
-            pass
-        finally:
-            self._session.release()
-
-    def _session_loop(self, ws) -> None:
-        hello = False
-        while True:
-            data = ws.recv()
+            if not self._authenticate(ws):
+                return
+            # Authenticated clients only compete for the session, so a rejected one never holds it.
+            if not self._session.acquire(blocking=False):
+                self._reply(ws, {"type": "busy", "message": "this policy is serving another robot session"})
+                ws.close()
+                return
             try:
-                msg = unpack(data)
-            except WireError as e:
-                self._reply(ws, {"type": "error", "message": f"malformed message: {e}"})
-                continue
-            kind = msg["type"]
-            if not hello:
-                if kind != "hello":
-                    self._reply(ws, {"type": "error", "message": "the first message must be 'hello'"})
-                    continue
-                tok = msg.get("token")
-                if self.token is not None and not (isinstance(tok, str) and hmac.compare_digest(tok, self.token)):
-                    self._reply(ws, {"type": "error", "message": "invalid token"})
-                    ws.close()
-                    return
-                if msg.get("protocol") != PROTOCOL_VERSION:
-                    self._reply(ws, {"type": "error", "message": f"protocol {msg.get('protocol')!r} is not "
-                                                                 f"supported; this server speaks {PROTOCOL_VERSION}"})
-                    continue
-                hello = True
                 self.stepper.reset(self.stepper.instruction)
                 self._reply(ws, {"type": "ready", "spec": self.stepper.spec})
+                self._session_loop(ws)
+            finally:
+                self._session.release()
+        except ConnectionClosed:
+            pass
+
+    def _next(self, ws) -> dict | None:
+        """The next message, or None after replying to a malformed one."""
+        try:
+            return unpack(ws.recv())
+        except WireError as e:
+            self._reply(ws, {"type": "error", "message": f"malformed message: {e}"})
+            return None
+
+    def _authenticate(self, ws) -> bool:
+        """Wait for a valid hello; False (connection closed) on a wrong token."""
+        while True:
+            msg = self._next(ws)
+            if msg is None:
                 continue
+            if msg["type"] != "hello":
+                self._reply(ws, {"type": "error", "message": "the first message must be 'hello'"})
+                continue
+            tok = msg.get("token")
+            if self.token is not None and not (isinstance(tok, str) and hmac.compare_digest(tok, self.token)):
+                self._reply(ws, {"type": "error", "message": "invalid token"})
+                ws.close()
+                return False
+            if msg.get("protocol") != PROTOCOL_VERSION:
+                self._reply(ws, {"type": "error", "message": f"protocol {msg.get('protocol')!r} is not "
+                                                             f"supported; this server speaks {PROTOCOL_VERSION}"})
+                continue
+            return True
+
+    def _session_loop(self, ws) -> None:
+        while True:
+            msg = self._next(ws)
+            if msg is None:
+                continue
+            kind = msg["type"]
             try:
                 self._reply(ws, self._dispatch(kind, msg))
             except BadRequest as e:
