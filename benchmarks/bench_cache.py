@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from robodual.data.generalist_cache import GeneralistCache
-from robodual.data.lerobot_format import LeRobotDataset
+from robodual.data import LeRobotDataset
 from robodual.data.sampler import ChunkSampler
 from robodual.policies.base import resolve_policy_dir
 from robodual.policies.conditioning import shifted_window

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_specialist.py                      # both presets, summary lines
     python benchmarks/bench_specialist.py --preset paper --threads 2 --json
-    python benchmarks/bench_specialist.py --baseline           # also time the plain module code
+    python benchmarks/bench_specialist.py --baseline           # also time inference="eager" (plain module code)
 
 Timings on a shared machine are noisy: compare numbers from one run (the baseline is timed in
 the same process, interleaved), and prefer --threads 1 when other processes use the cores. With
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--dtype", choices=DTYPES, default="float32")
-    ap.add_argument("--baseline", action="store_true", help="also time the reference (pre-fast-path) code")
+    ap.add_argument("--baseline", action="store_true", help='also time inference="eager" (the plain module code)')
     ap.add_argument("--json", action="store_true", help="print the full result as JSON")
     args = ap.parse_args(argv)
 

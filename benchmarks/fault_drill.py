@@ -28,7 +28,7 @@ def drill(policy, fault: str, slow_s: float, hz: float, seconds: float, at_call:
     obs = {k: rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for k in policy.image_keys}
     obs["observation.state"] = np.zeros(policy.proprio_dim or 0, np.float32)
     spec = WorkerSpec("robodual.runtime.faults:faulty_generalist", dict(
-        inner="robodual.runtime.factories:load_generalist", inner_kwargs={"path": policy.generalist_path},
+        inner="robodual.policies.generalist_policy:load_generalist", inner_kwargs={"path": policy.generalist_path},
         fault=fault, at_call=at_call, slow_s=slow_s, once_file=tempfile.mktemp(prefix="robodual-fault-")), threads=1)
     rt = make_runtime(policy, "process", control_hz=hz, hang_timeout_s=hang_timeout_s, worker_spec=spec,
                       standby=standby)

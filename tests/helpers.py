@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robodual.data.lerobot_format import LeRobotDatasetWriter
+from robodual.data import LeRobotDatasetWriter
 
 CAM = "observation.images.cam"
 

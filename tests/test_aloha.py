@@ -212,7 +212,7 @@ def test_reward_matches_gym_aloha():
 # ---------------------------------------------------------------------------------- pipeline
 def test_collect_train_eval_end_to_end(tmp_path):
     from robodual.cli.main import main
-    from robodual.data.lerobot_format import LeRobotDataset
+    from robodual.data import LeRobotDataset
 
     ds, run, ev = tmp_path / "ds", tmp_path / "run", tmp_path / "eval"
     assert main(["collect", "--env", "aloha", "--tasks", "transfer_cube", "--episodes", "1",

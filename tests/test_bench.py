@@ -7,12 +7,11 @@ from diffusers import DDIMScheduler
 
 from robodual.evaluation.bench import bench_specialist
 from robodual.records import SpecialistCondition
-from robodual.specialist import fast
+from robodual.specialist import inference
 from robodual.specialist.configuration import SensorConfig, SpecialistConfig
-from robodual.specialist.diffusion import DDIMSteps, encode_for_sampling, make_scheduler, sample
-from robodual.specialist.encoders import SensorEncoder
-from robodual.specialist.layers import reference_inference
-from robodual.specialist.modeling import SpecialistModel
+from robodual.specialist.diffusion import encode_for_sampling, make_scheduler, sample
+from robodual.specialist.inference import DDIMSteps
+from robodual.specialist.modeling import SensorEncoder, SpecialistModel
 
 
 def small_cfg(**kw) -> SpecialistConfig:
@@ -64,6 +63,7 @@ def test_bench_cpu_preset_returns_sane_numbers():
     for k in ("step_ms", "step_ms_p90", "encode_ms", "sensor_ms", "denoise_ms"):
         assert 0 < r[k] < 60_000, (k, r[k])
     assert r["step_ms_p90"] >= r["step_ms"] and r["sensor_ms"] <= r["encode_ms"] * 1.5
+    assert r["inference"] == "fast"  # the policy's default "auto" covers the cpu preset
 
 
 def test_bench_options():
@@ -120,7 +120,7 @@ def test_fast_denoiser_matches_model_denoise(kw, generalist, repeats):
     cfg = small_cfg(**kw)
     model = SpecialistModel(cfg).eval()
     randomize(model)
-    assert fast.supports(model)
+    assert inference.supports(model, make_scheduler(cfg)) is None
     cond = make_cond(generalist=generalist)
     with torch.no_grad():
         enc = model.encode_condition(cond)
@@ -128,7 +128,7 @@ def test_fast_denoiser_matches_model_denoise(kw, generalist, repeats):
             enc = enc.repeat_for_guidance(model.encode_condition(cond, {"proprio": torch.ones(2, dtype=torch.bool),
                                                                         "latents": torch.ones(2, dtype=torch.bool)}))
         ts = torch.tensor([99, 60, 21, 0])
-        den = fast.FastDenoiser(model, enc, ts, repeats)
+        den = inference.FastDenoiser(model, enc, ts, repeats)
         x = torch.randn(2, 6, 3)
         for i, t in enumerate(ts):
             ref = model.denoise(torch.cat([x] * repeats), t.expand(2 * repeats), enc)
@@ -143,25 +143,32 @@ def test_fast_sampling_matches_reference_and_returns_a_normal_tensor():
     randomize(model, scale=0.1)
     sched = make_scheduler(cfg)
     cond, noise = make_cond(generalist=True), torch.randn(2, 6, 3)
-    a = sample(model, sched, cond, noise=noise)
-    with reference_inference():
-        assert not fast.supports(model)
-        b = sample(model, sched, cond, noise=noise)
+    a = sample(model, sched, cond, noise=noise, inference="fast")
+    b = sample(model, sched, cond, noise=noise, inference="eager")
     torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
-    assert not a.is_inference()
-    a += 1  # callers may modify it in place
+    assert torch.equal(sample(model, sched, cond, noise=noise), a)  # "auto" takes the fast path here
+    for x in (a, b):
+        assert not x.is_inference()
+        x += 1  # callers may modify it in place
 
 
 def test_fast_path_is_skipped_for_hooked_or_training_models():
     cfg = small_cfg(dropout=0.1)
     model = SpecialistModel(cfg)
-    assert not fast.supports(model)  # training mode with dropout: the reference path applies it
+    sched = make_scheduler(cfg)
+    assert "dropout" in inference.supports(model, sched)  # training mode with dropout: the reference path applies it
     model.eval()
-    assert fast.supports(model)
+    assert inference.supports(model, sched) is None
     h = model.blocks[0].mlp.register_forward_hook(lambda *a: None)
-    assert not fast.supports(model)
+    assert "hooks" in inference.supports(model, sched)
+    with pytest.raises(ValueError, match="hooks"):
+        sample(model, sched, make_cond(), inference="fast")
     h.remove()
-    assert fast.supports(model)
+    assert inference.supports(model, sched) is None
+    h = model.sensors["cam"].encoder.register_forward_hook(lambda *a: None)
+    assert "sensor 'cam'" in inference.supports(model, sched)
+    h.remove()
+    assert inference.supports(model, sched) is None
 
 
 @pytest.mark.parametrize(
@@ -179,9 +186,8 @@ def test_encoder_inference_path_matches_module_path(sensor, out_width):
     images = torch.rand(2, sensor.channels, sensor.image_size, sensor.image_size, generator=g)
     ref = enc(images)  # autograd on: module path
     with torch.no_grad():
-        out = enc(images)
-        with reference_inference():
-            ref_nograd = enc(images)
+        out = inference.resampler_forward(enc.resampler, inference.vit_forward(enc.encoder, images))
+        ref_nograd = enc(images)
     torch.testing.assert_close(out, ref.detach(), rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out, ref_nograd, rtol=1e-4, atol=1e-5)
 
@@ -208,3 +214,39 @@ def test_encode_for_sampling_equals_separate_branches(generalist, guided):
             close(v, v2)
         enc, use_cfg = encode_for_sampling(model, cond, guidance_scale=1.0)
         assert not use_cfg and enc.cond_vec.shape == (2, 32)
+
+
+# --- the inference argument -------------------------------------------------------------------
+def test_inference_argument_is_validated_and_fast_names_what_it_does_not_cover():
+    cfg = small_cfg()
+    model = SpecialistModel(cfg).eval()
+    sched, cond = make_scheduler(cfg), make_cond()
+    with pytest.raises(ValueError, match="inference must be one of"):
+        sample(model, sched, cond, inference="turbo")
+    thresh = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
+                           thresholding=True, clip_sample=False)
+    assert "thresholding" in inference.supports(model, thresh)
+    with pytest.raises(ValueError, match="thresholding"):
+        sample(model, thresh, cond, inference="fast")
+    assert inference.supports(model, None) is None  # the model alone (encoding)
+
+
+def test_fast_encoders_equal_eager_encoders():
+    cfg = small_cfg()
+    model = SpecialistModel(cfg).eval()
+    randomize(model, scale=0.05)
+    cond = make_cond(generalist=True)
+    with torch.no_grad():
+        a, use_a = encode_for_sampling(model, cond, inference="fast")
+        b, use_b = encode_for_sampling(model, cond, inference="eager")
+        torch.testing.assert_close(inference.encode_sensors(model, cond.images), model.encode_sensors(cond.images),
+                                   rtol=1e-4, atol=1e-5)
+    assert use_a and use_b
+    torch.testing.assert_close(a.cond_vec, b.cond_vec)
+    for (k, v), (k2, v2) in zip(a.context_kv, b.context_kv):
+        torch.testing.assert_close(k, k2, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(v, v2, rtol=1e-4, atol=1e-5)
+    bad = dict(cond.images)
+    bad["cam"] = bad["cam"][:, :1]
+    with pytest.raises(ValueError, match="expected 3 channels"):  # the model's own error, either way
+        inference.encode_sensors(model, bad)

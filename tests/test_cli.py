@@ -3,7 +3,7 @@ import json
 import pytest
 
 from robodual.cli.main import main
-from robodual.data.lerobot_format import LeRobotDataset
+from robodual.data import LeRobotDataset
 
 
 def test_collect_train_eval_end_to_end(tmp_path, capsys):

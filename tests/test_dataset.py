@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from robodual.data import LeRobotDataset, LeRobotDatasetWriter, NormStats, aggregate_stats, compute_stats
-from robodual.data import lerobot_format as lf
+from robodual.data.lerobot import layout, schema, writer
 
 FPS = 10
 H = W = 32
@@ -115,7 +115,7 @@ def test_roundtrip_video(tmp_path):
     for i in range(3):
         assert (root / f"data/chunk-000/file-{i:03d}.parquet").exists()
         assert (root / f"videos/{CAM}/chunk-000/file-{i:03d}.mp4").exists()
-    assert not (root / lf.STAGING_DIR).exists()
+    assert not (root / layout.STAGING_DIR).exists()
 
     # per-episode access and metadata
     ep1 = ds.episode_frames(1)
@@ -234,7 +234,7 @@ def test_interrupted_commit_then_resume(tmp_path, monkeypatch, step):
     w = LeRobotDatasetWriter.create(root, fps=FPS, features=make_features(), resume=True)
     third = make_episode(15, 2)
     calls = {"n": 0}
-    real = lf._commit_replace
+    real = writer._commit_replace
 
     def dying_replace(src, dst):
         if calls["n"] == step:
@@ -242,10 +242,10 @@ def test_interrupted_commit_then_resume(tmp_path, monkeypatch, step):
         calls["n"] += 1
         real(src, dst)
 
-    monkeypatch.setattr(lf, "_commit_replace", dying_replace)
+    monkeypatch.setattr(writer, "_commit_replace", dying_replace)
     with pytest.raises(_Killed):
         w.add_episode(third, "a new task")
-    monkeypatch.setattr(lf, "_commit_replace", real)
+    monkeypatch.setattr(writer, "_commit_replace", real)
 
     ds = LeRobotDataset(root)  # loads with the two committed episodes only
     check_content(ds, eps, image_tol=3.0)
@@ -262,7 +262,7 @@ def test_interrupted_commit_then_resume(tmp_path, monkeypatch, step):
     np.testing.assert_array_equal(ds.episode_frames(2)["task_index"], np.full(15, 2))
     assert ds.stats["action"]["count"].tolist() == [36]
     assert sorted(p.name for p in (root / "data/chunk-000").iterdir()) == [f"file-00{i}.parquet" for i in range(3)]
-    assert not (root / lf.STAGING_DIR).exists()
+    assert not (root / layout.STAGING_DIR).exists()
 
 
 def test_killed_process_leaves_loadable_dataset(tmp_path):
@@ -272,25 +272,25 @@ def test_killed_process_leaves_loadable_dataset(tmp_path):
         import os, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         import test_dataset as T
-        from robodual.data import lerobot_format as lf
+        from robodual.data.lerobot import writer
         from robodual.data import LeRobotDatasetWriter
         w = LeRobotDatasetWriter.create({str(root)!r}, fps=T.FPS, features=T.make_features())
         w.add_episode(T.make_episode(12, 0), "reach the goal")
         calls = [0]
-        real = lf._commit_replace
+        real = writer._commit_replace
         def replace(src, dst):
             if calls[0] == 3:   # after video, data and episodes: die hard, no cleanup
                 os._exit(9)
             calls[0] += 1
             real(src, dst)
-        lf._commit_replace = replace
+        writer._commit_replace = replace
         w.add_episode(T.make_episode(9, 1), "reach the goal")
         """
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, timeout=60)
     assert proc.returncode == 9, proc.stderr.decode()[-2000:]
-    assert (root / lf.STAGING_DIR).exists()  # the dead process left its staging behind
+    assert (root / layout.STAGING_DIR).exists()  # the dead process left its staging behind
     ds = LeRobotDataset(root)
     assert ds.num_episodes == 1 and ds.num_frames == 12
     w = LeRobotDatasetWriter.create(root, fps=FPS, features=make_features(), resume=True)
@@ -298,7 +298,7 @@ def test_killed_process_leaves_loadable_dataset(tmp_path):
     w.close()
     ds = LeRobotDataset(root)
     check_content(ds, [make_episode(12, 0), make_episode(9, 1)], image_tol=3.0, tasks=["reach the goal"] * 2)
-    assert not (root / lf.STAGING_DIR).exists()
+    assert not (root / layout.STAGING_DIR).exists()
 
 
 def test_existing_dir_needs_resume(tmp_path):
@@ -461,8 +461,8 @@ def build_lerobot_style_dataset(root: Path) -> list[dict]:
     info = {
         "codebase_version": "v3.0", "robot_type": "so100", "total_episodes": 2, "total_frames": n,
         "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
-        "fps": FPS, "splits": {"train": "0:2"}, "data_path": lf.DEFAULT_DATA_PATH, "video_path": lf.DEFAULT_VIDEO_PATH,
-        "features": {**feats, **lf.DEFAULT_FEATURES},
+        "fps": FPS, "splits": {"train": "0:2"}, "data_path": layout.DEFAULT_DATA_PATH, "video_path": layout.DEFAULT_VIDEO_PATH,
+        "features": {**feats, **schema.DEFAULT_FEATURES},
     }
     info["features"][CAM]["info"] = {"video.codec": "av1" if codec == "libsvtav1" else "h264", "video.fps": FPS}
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))

@@ -16,7 +16,7 @@ from robodual.policies.base import from_pretrained
 from robodual.policies.conditioning import latency_offsets, shifted_window
 from robodual.policies.dual_policy import DualPolicy
 from robodual.runtime import StaleGeneralistError, make_runtime
-from robodual.training.config import TrainConfig
+from robodual.training.config import SpecialistTrainConfig
 from robodual.training.train_specialist import train_specialist
 
 
@@ -78,7 +78,7 @@ def test_dual_checkpoint_loads_as_a_dual_policy(dual):
 
 def test_cache_and_on_the_fly_train_the_same_model(dual, tmp_path):
     def run(name, cache):
-        tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / name), steps=2, batch_size=4, save_every=2,
+        tc = SpecialistTrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / name), steps=2, batch_size=4, save_every=2,
                          logger="none", random_shift=0, overrides=dict(SPEC_TINY), generalist=str(dual["generalist_run"]),
                          cache=cache, mixed_precision="no")
         final = train_specialist(tc, progress=False)
@@ -95,13 +95,13 @@ def test_wrong_cache_or_generalist_is_refused(dual, tmp_path):
 
     shutil.copytree(dual["generalist"], other)
     (other / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes()[:-4] + b"\0\0\0\0")
-    tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, logger="none",
+    tc = SpecialistTrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, logger="none",
                      overrides=dict(SPEC_TINY), generalist=str(other), cache=str(dual["cache"]))
     with pytest.raises(ValueError, match="another generalist"):
         train_specialist(tc, progress=False)
     assert not (tmp_path / "r").exists()
     with pytest.raises(ValueError, match="cache needs generalist"):
-        TrainConfig(dataset="d", out="o", cache="c").validate()
+        SpecialistTrainConfig(dataset="d", out="o", cache="c")
     with pytest.raises(ValueError, match="not the one this specialist was trained with"):
         DualPolicy.from_pretrained(dual["dual"], generalist=other)
 
@@ -144,7 +144,7 @@ def test_staleness_limit_raises_a_fault_the_caller_can_handle(dual):
 
 @pytest.mark.parametrize("switch", ["use_latents", "use_generalist_actions", "use_proprio", "use_sensors"])
 def test_each_condition_can_be_switched_off(dual, tmp_path, switch):
-    tc = TrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, batch_size=4, save_every=1,
+    tc = SpecialistTrainConfig(dataset=str(dual["dataset"]), out=str(tmp_path / "r"), steps=1, batch_size=4, save_every=1,
                      logger="none", random_shift=0, overrides={**SPEC_TINY, switch: False},
                      generalist=str(dual["generalist_run"]), cache=str(dual["cache"]))
     p = from_pretrained(train_specialist(tc, progress=False))

@@ -198,7 +198,7 @@ def test_instructions_cover_all_tasks():
 
 # ---------------------------------------------------------------------------------- collect
 def test_collect_resume_and_interrupt(tmp_path, monkeypatch):
-    from robodual.data.lerobot_format import LeRobotDataset, LeRobotDatasetWriter
+    from robodual.data import LeRobotDataset, LeRobotDatasetWriter
     from robodual.envs.collect import COLLECTION_META, collect
 
     out = tmp_path / "ds"

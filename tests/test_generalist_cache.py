@@ -13,9 +13,9 @@ from safetensors.numpy import load_file
 
 from helpers import CAM, write_synthetic_dataset
 from robodual.data.generalist_cache import INFO_NAME, GeneralistCache, GeneralistCacheWriter, dataset_fingerprint
-from robodual.data.lerobot_format import LeRobotDataset
+from robodual.data import LeRobotDataset
 from robodual.generalist.base import Generalist
-from robodual.generalist.configuration import GeneralistConfig
+from robodual.generalist.configuration import TinyGeneralistConfig
 from robodual.records import GeneralistOutput
 from robodual.training.cache_generalist import cache_generalist, generalist_fingerprint
 
@@ -31,7 +31,7 @@ class FakeGeneralist(Generalist):
 
     def __init__(self, seed: int = 0, fail_at: int | None = None):
         super().__init__()
-        self.config = GeneralistConfig(backend="tiny", action_dim=A, chunk_size=K_G, image_keys=[CAM])
+        self.config = TinyGeneralistConfig(action_dim=A, chunk_size=K_G, image_keys=[CAM])
         self.proj = torch.nn.Linear(2, 2)
         self.seed, self.fail_at, self.calls, self.frames = seed, fail_at, 0, 0
 
@@ -39,10 +39,14 @@ class FakeGeneralist(Generalist):
     def latent_dim(self) -> int:
         return D
 
-    def compute_loss(self, images, instructions, actions, action_mask=None):
+    def compute_loss(self, batch, model=None):
         raise NotImplementedError
 
-    def save_pretrained(self, path) -> None:
+    def save_weights(self, directory, state_dict=None):
+        raise NotImplementedError
+
+    @classmethod
+    def load(cls, config, directory, saved, device="cpu", trainable=False):
         raise NotImplementedError
 
     def generate(self, images, instructions) -> GeneralistOutput:

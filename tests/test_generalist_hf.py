@@ -18,7 +18,8 @@ pytest.importorskip("peft")
 transformers = pytest.importorskip("transformers")
 
 from robodual.data.stats import NormStats  # noqa: E402
-from robodual.generalist.configuration import GeneralistConfig  # noqa: E402
+from robodual.generalist.configuration import HFGeneralistConfig  # noqa: E402
+from robodual.policies.generalist_policy import GeneralistPolicy  # noqa: E402
 from robodual.generalist.hf import HFGeneralist  # noqa: E402
 
 CAM, CAM2 = "observation.images.cam", "observation.images.wrist"
@@ -67,12 +68,12 @@ def model_dir(tmp_path_factory):
     return build_tiny_llava(tmp_path_factory.mktemp("tiny_llava"))
 
 
-def make_config(model_dir, **kw) -> GeneralistConfig:
-    base = dict(backend="hf", model_path=str(model_dir), action_dim=A, chunk_size=K, image_keys=[CAM],
+def make_config(model_dir, **kw) -> HFGeneralistConfig:
+    base = dict(model_path=str(model_dir), action_dim=A, chunk_size=K, image_keys=[CAM],
                 prompt="In: What action should the robot take to {instruction}? Out:", lora_rank=4, lora_alpha=8,
                 latent_layer=-1)
     base.update(kw)
-    return GeneralistConfig(**base)
+    return HFGeneralistConfig(**base)
 
 
 def batch(b: int = 2, seed: int = 0, keys=(CAM,)):
@@ -83,13 +84,18 @@ def batch(b: int = 2, seed: int = 0, keys=(CAM,)):
     return images, instructions, actions
 
 
+def loss_of(gen, images, instructions, actions, mask=None):
+    return gen.compute_loss({"images": images, "instructions": instructions, "actions": actions,
+                             "action_mask": mask})[0]
+
+
 def train(gen, steps: int, lr: float = 1e-2):
     images, instructions, actions = batch()
     opt = torch.optim.AdamW(gen.trainable_parameters(), lr=lr)
     losses = []
     gen.train()
     for _ in range(steps):
-        loss = gen.compute_loss(images, instructions, actions)
+        loss = loss_of(gen, images, instructions, actions)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -136,11 +142,11 @@ def test_loss_only_on_action_tokens_and_masked_steps(model_dir):
     other[0, 1] = -other[0, 1]
     gen.eval()
     with torch.no_grad():
-        la = gen.compute_loss(images, instructions, actions, mask)
-        lb = gen.compute_loss(images, instructions, other, mask)
+        la = loss_of(gen, images, instructions, actions, mask)
+        lb = loss_of(gen, images, instructions, other, mask)
     assert torch.allclose(la, lb)
     gen.train()
-    zero = gen.compute_loss(images, instructions, actions, torch.zeros(2, K, dtype=torch.bool))
+    zero = loss_of(gen, images, instructions, actions, torch.zeros(2, K, dtype=torch.bool))
     assert zero.item() == 0.0 and zero.requires_grad
 
 
@@ -190,47 +196,49 @@ def test_two_cameras_and_descending_order(model_dir):
     out = gen.generate(images, instructions)
     assert out.latents.shape[:2] == (2, enc["input_ids"].shape[1] + K * (A + 1))
     gen.train()
-    loss = gen.compute_loss(images, instructions, actions)
+    loss = loss_of(gen, images, instructions, actions)
     loss.backward()
     assert torch.isfinite(loss)
     assert all(p.grad is not None for p in gen.trainable_parameters())
 
 
 def test_save_load_round_trip_lora(model_dir, tmp_path):
-    stats = {"action": NormStats(np.zeros(A), np.ones(A), -np.ones(A), np.ones(A))}
-    gen = HFGeneralist(make_config(model_dir), stats=stats, device="cpu")
+    stats = {"action": NormStats.identity(A)}
+    gen = HFGeneralist(make_config(model_dir), device="cpu")
+    policy = GeneralistPolicy(gen, stats)
     train(gen, 5)
     images, instructions, _ = batch(seed=1)
     before = gen.generate(images, instructions)
-    out_dir = gen.save_pretrained(tmp_path / "gen")
+    out_dir = policy.save_pretrained(tmp_path / "gen")
     cfg = json.loads((out_dir / "config.json").read_text())
     assert cfg["policy_type"] == "generalist" and cfg["backend"] == "hf" and cfg["weights"] == "lora"
     assert cfg["model_path"] == str(model_dir.resolve())
     assert (out_dir / "adapter" / "adapter_model.safetensors").is_file()
     assert not (out_dir / "model").exists()  # LoRA checkpoints do not copy the base model
     assert json.loads((out_dir / "normalization.json").read_text())["action"]["max"] == [1.0] * A
-    gen.save_pretrained(out_dir)  # overwriting in place works and leaves no temp dirs behind
+    policy.save_pretrained(out_dir)  # overwriting in place works and leaves no temp dirs behind
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gen"]
-    loaded = HFGeneralist.from_pretrained(out_dir, device="cpu")
+    loaded_policy = GeneralistPolicy.from_pretrained(out_dir, device="cpu")
+    loaded = loaded_policy.generalist
     assert not loaded.training and not loaded.trainable_parameters()
     after = loaded.generate(images, instructions)
     assert torch.equal(before.actions, after.actions)
     assert torch.equal(before.latents, after.latents) and torch.equal(before.latents_mask, after.latents_mask)
-    assert loaded.stats["action"].max.tolist() == [1.0] * A
+    assert loaded_policy.stats["action"].max.tolist() == [1.0] * A
     # the base model moved: name its new place
     moved = shutil.copytree(model_dir, tmp_path / "elsewhere")
-    again = HFGeneralist.from_pretrained(out_dir, device="cpu", model_path=str(moved))
+    again = GeneralistPolicy.from_pretrained(out_dir, device="cpu", model_path=str(moved)).generalist
     assert torch.equal(again.generate(images, instructions).actions, before.actions)
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        HFGeneralist.from_pretrained(out_dir, device="cpu", model_path=str(tmp_path / "gone"))
-    resumed = HFGeneralist.from_pretrained(out_dir, device="cpu", trainable=True)
+        GeneralistPolicy.from_pretrained(out_dir, device="cpu", model_path=str(tmp_path / "gone"))
+    resumed = GeneralistPolicy.from_pretrained(out_dir, device="cpu", trainable=True).generalist
     assert resumed.trainable_parameters() and all(
         "lora_" in n for n, p in resumed.named_parameters() if p.requires_grad)
     # an explicit state dict (the trainer's EMA weights) is what gets saved: zeroed LoRA = the base model
     sd = {k: (torch.zeros_like(v) if "lora_B" in k else v) for k, v in gen.state_dict().items()}
-    gen.save_pretrained(tmp_path / "ema", state_dict=sd)
+    policy.save_pretrained(tmp_path / "ema", state_dict=sd)
     base = HFGeneralist(make_config(model_dir), device="cpu").generate(images, instructions)
-    ema = HFGeneralist.from_pretrained(tmp_path / "ema", device="cpu").generate(images, instructions)
+    ema = GeneralistPolicy.from_pretrained(tmp_path / "ema", device="cpu").generalist.generate(images, instructions)
     assert torch.equal(base.actions, ema.actions) and not torch.equal(base.actions, before.actions)
 
 
@@ -242,15 +250,16 @@ def test_save_load_round_trip_full_finetune(model_dir, tmp_path):
     assert losses[-1] < losses[0]
     images, instructions, _ = batch(seed=2)
     before = gen.generate(images, instructions)
-    out_dir = gen.save_pretrained(tmp_path / "full")
+    policy = GeneralistPolicy(gen, {"action": NormStats.identity(A)})
+    out_dir = policy.save_pretrained(tmp_path / "full")
     assert json.loads((out_dir / "config.json").read_text())["weights"] == "full"
     assert list((out_dir / "model").glob("*.safetensors"))
     moved = tmp_path / "moved_base"  # a full checkpoint does not need the base model any more
     shutil.copytree(model_dir, moved)
     gen.config.model_path = str(moved)
-    out_dir = gen.save_pretrained(tmp_path / "full")
+    out_dir = policy.save_pretrained(tmp_path / "full")
     shutil.rmtree(moved)
-    loaded = HFGeneralist.from_pretrained(out_dir, device="cpu")
+    loaded = GeneralistPolicy.from_pretrained(out_dir, device="cpu").generalist
     assert not loaded.trainable_parameters()
     after = loaded.generate(images, instructions)
     assert torch.equal(before.actions, after.actions) and torch.equal(before.latents, after.latents)
@@ -274,7 +283,7 @@ def test_clear_errors(model_dir, tmp_path):
     with pytest.raises(ValueError, match="not one token"):
         HFGeneralist(make_config(model_dir, separator_token="two words"), device="cpu")
     with pytest.raises(ValueError, match="needs model_path"):
-        GeneralistConfig(backend="hf").validate()
+        HFGeneralistConfig()
     gen = HFGeneralist(make_config(model_dir), device="cpu")
     with pytest.raises(KeyError, match="missing image"):
         gen.generate({}, ["push the block"])
@@ -283,13 +292,13 @@ def test_clear_errors(model_dir, tmp_path):
 def test_train_generalist_drives_the_hf_backend_with_grad_accumulation(model_dir, tmp_path):
     from helpers import write_synthetic_dataset
     from robodual.policies import from_pretrained
-    from robodual.training.config import TrainConfig
+    from robodual.training.config import GeneralistTrainConfig
     from robodual.training.train_generalist import train_generalist
 
     ds = write_synthetic_dataset(tmp_path / "ds", episodes=2, length=10, size=16)
-    tc = TrainConfig(dataset=str(ds), out=str(tmp_path / "run"), backend="hf", model_path=str(model_dir),
-                     lora_rank=4, chunk_size=2, steps=2, batch_size=2, save_every=2, logger="none", lr=1e-3,
-                     ema_decay=0.0, overrides={"grad_accum": 2})
+    tc = GeneralistTrainConfig(dataset=str(ds), out=str(tmp_path / "run"), backend="hf", model_path=str(model_dir),
+                               lora_rank=4, chunk_size=2, steps=2, batch_size=2, save_every=2, logger="none", lr=1e-3,
+                               ema_decay=0.0, overrides={"grad_accum": 2})
     train_generalist(tc, progress=False)
     policy = from_pretrained(tmp_path / "run")
     obs = {CAM: np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}

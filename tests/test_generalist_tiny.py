@@ -9,27 +9,27 @@ import torch
 from safetensors.torch import load_file
 
 from helpers import CAM, write_synthetic_dataset
-from robodual.data.lerobot_format import LeRobotDataset
+from robodual.data import LeRobotDataset
 from robodual.data.sampler import ChunkSampler
 from robodual.data.stats import NormStats
 from robodual.evaluation.rollout import check_compatible
 from robodual.generalist.action_tokenizer import ActionTokenizer
-from robodual.generalist.configuration import GeneralistConfig
+from robodual.generalist.configuration import TinyGeneralistConfig
 from robodual.generalist.tiny import BOS_ID, N_SPECIAL, SEP_ID, TinyGeneralist
 from robodual.policies import from_pretrained
 from robodual.policies.generalist_policy import GeneralistPolicy
-from robodual.policies.specialist_policy import images_to_tensor
+from robodual.common.images import images_to_tensor
 from robodual.training import train_generalist as tg
 from robodual.training.checkpoint import latest_checkpoint
-from robodual.training.config import TrainConfig
+from robodual.training.config import GeneralistTrainConfig
 
 TINY = {"width": 32, "layers": 2, "heads": 2, "vision_layers": 1, "text_max_tokens": 8}
 
 
-def tiny_config(**kw) -> GeneralistConfig:
+def tiny_config(**kw) -> TinyGeneralistConfig:
     d = dict(action_dim=4, chunk_size=3, image_keys=[CAM], image_size=16, patch_size=8, **TINY)
     d.update(kw)
-    return GeneralistConfig(**d)
+    return TinyGeneralistConfig(**d)
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +48,8 @@ def images(b=2, seed=0):
 
 
 def cfg(dataset, out, steps=6, **kw):
-    return TrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2, logger="none",
-                       random_shift=1, chunk_size=3, overrides=dict(TINY), **kw)
+    return GeneralistTrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2,
+                                 logger="none", random_shift=1, chunk_size=3, overrides=dict(TINY), **kw)
 
 
 # --- tokens -----------------------------------------------------------------------------------
@@ -121,9 +121,10 @@ def test_training_steps_reduce_the_loss(dataset):
     acts, mask = stats.normalize(torch.as_tensor(b["actions"])), torch.as_tensor(b["action_mask"])
     texts = [ds.tasks[i] for i in b["task_index"]]
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    first = m.compute_loss(imgs, texts, acts, mask).item()
+    batch = {"images": imgs, "instructions": texts, "actions": acts, "action_mask": mask}
+    first = m.compute_loss(batch)[0].item()
     for _ in range(30):
-        loss = m.compute_loss(imgs, texts, acts, mask)
+        loss = m.compute_loss(batch)[0]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -132,20 +133,19 @@ def test_training_steps_reduce_the_loss(dataset):
 
 
 def test_save_load_round_trip_gives_identical_generate(model, tmp_path):
-    model.stats = {"action": NormStats(np.zeros(4), np.ones(4), -np.ones(4), np.ones(4))}
-    model.extra = {"image_size": 16}
-    model.save_pretrained(tmp_path / "g")
-    model.save_pretrained(tmp_path / "g")  # overwriting an existing directory is atomic too
+    saved = GeneralistPolicy(model, {"action": NormStats.identity(4)}, extra={"image_size": 16})
+    saved.save_pretrained(tmp_path / "g")
+    saved.save_pretrained(tmp_path / "g")  # overwriting an existing directory is atomic too
     raw = json.loads((tmp_path / "g" / "config.json").read_text())
     assert raw["policy_type"] == "generalist" and raw["backend"] == "tiny"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g"]
-    loaded = TinyGeneralist.from_pretrained(tmp_path / "g")
-    # the frozen text encoder's states depend (~1e-4) on which strings it first encoded together
-    loaded._text = model.text
+    loaded_policy = GeneralistPolicy.from_pretrained(tmp_path / "g")
+    loaded = loaded_policy.generalist
+    assert isinstance(loaded, TinyGeneralist)
     a, b = model.generate(images(), ["push the block"] * 2), loaded.generate(images(), ["push the block"] * 2)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.latents, b.latents)
     assert torch.equal(a.latents_mask, b.latents_mask)
-    assert loaded.stats["action"].to_dict() == model.stats["action"].to_dict()
+    assert loaded_policy.stats["action"].to_dict() == saved.stats["action"].to_dict()
     policy = from_pretrained(tmp_path / "g")
     assert isinstance(policy, GeneralistPolicy) and policy.image_size == 16
     (tmp_path / "g" / "model.safetensors").write_bytes(b"junk")
@@ -225,7 +225,7 @@ def test_bad_generalist_inputs_give_clear_errors(dataset, tmp_path):
     with pytest.raises(ValueError, match="camera 'nope'"):
         tg.train_generalist(cfg(dataset, tmp_path / "a", cameras=["nope"]), progress=False)
     with pytest.raises(ValueError, match="unknown fields"):
-        tg.train_generalist(TrainConfig(dataset=str(dataset), out=str(tmp_path / "b"), steps=1, logger="none",
-                                        overrides={"wdith": 3}), progress=False)
+        tg.train_generalist(GeneralistTrainConfig(dataset=str(dataset), out=str(tmp_path / "b"), steps=1,
+                                                  logger="none", overrides={"wdith": 3}), progress=False)
     with pytest.raises(ValueError, match="multiple of patch_size"):
         tiny_config(image_size=20).validate()

@@ -20,7 +20,7 @@ def obs(seed=0):
 
 def faulty(dual, fault, at_call=2, slow_s=0.0, once_file=None):
     return WorkerSpec("robodual.runtime.faults:faulty_generalist", dict(
-        inner="robodual.runtime.factories:load_generalist", inner_kwargs={"path": str(dual["generalist"])},
+        inner="robodual.policies.generalist_policy:load_generalist", inner_kwargs={"path": str(dual["generalist"])},
         fault=fault, at_call=at_call, slow_s=slow_s, once_file=once_file,
     ), threads=1)
 
@@ -96,7 +96,7 @@ def test_a_slow_worker_becomes_a_staleness_fault(dual):
 
 
 def test_a_worker_that_cannot_start_is_a_clear_error():
-    w = ProcessWorker(WorkerSpec("robodual.runtime.factories:load_generalist", {"path": "/nonexistent"}),
+    w = ProcessWorker(WorkerSpec("robodual.policies.generalist_policy:load_generalist", {"path": "/nonexistent"}),
                       max_startup_failures=2)
     with pytest.raises(RuntimeError, match="failed 2 times before it was ready"):
         w.wait_ready(120)

@@ -1,11 +1,16 @@
+import dataclasses
+import warnings
+
 import numpy as np
 import pytest
 import torch
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler, EulerDiscreteScheduler
 
 from robodual.policies.conditioning import shifted_window
 from robodual.records import SpecialistCondition
 from robodual.specialist.aggregation import TemporalAggregator
-from robodual.specialist.configuration import SpecialistConfig, SensorConfig, cpu, paper
+from robodual.specialist.configuration import SpecialistConfig, SensorConfig, cpu, paper, preset
+from robodual.specialist import diffusion
 from robodual.specialist.diffusion import guided, make_scheduler, sample, training_loss
 from robodual.specialist.modeling import SpecialistModel
 
@@ -216,3 +221,119 @@ def test_shifted_window_on_a_hand_made_sequence():
     assert not mask.any()
     with pytest.raises(ValueError):
         shifted_window(gen, age=-1, chunk_size=4)
+
+
+# --- the scheduler seam -------------------------------------------------------------------------
+@pytest.mark.parametrize("name,cls", [("DDPM", DDPMScheduler), ("DPMSolverMultistep", DPMSolverMultistepScheduler)])
+def test_swapped_scheduler_samples_eagerly_with_one_warning(name, cls, monkeypatch):
+    monkeypatch.setattr(diffusion, "_warned", set())
+    cfg = tiny_cfg(noise_scheduler_type=name)
+    model = SpecialistModel(cfg).eval()
+    randomize(model, seed=1)
+    sched = make_scheduler(cfg)
+    assert type(sched) is cls and sched.config.num_train_timesteps == 100
+    assert sched.config.prediction_type == "sample" and sched.config.beta_schedule == "squaredcos_cap_v2"
+    cond = make_cond()
+    with pytest.warns(UserWarning, match=f"{cls.__name__}.*only DDIMScheduler"):
+        a = sample(model, sched, cond, generator=torch.Generator().manual_seed(0), inference="auto")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        b = sample(model, sched, cond, generator=torch.Generator().manual_seed(0))
+        c = sample(model, sched, cond, generator=torch.Generator().manual_seed(0), inference="eager")
+    assert not [w for w in caught if "specialist sampling" in str(w.message)]  # once per reason, not per step
+    assert a.shape == (2, 6, 3) and torch.isfinite(a).all()
+    assert torch.equal(a, b) and torch.equal(a, c)  # "auto" ran the eager path
+    with pytest.raises(ValueError, match=f"inference='fast'.*{cls.__name__}"):
+        sample(model, sched, cond, inference="fast")
+    loss = training_loss(model, cfg, sched, torch.rand(2, 6, 3) * 2 - 1, cond)  # after set_timesteps too
+    assert torch.isfinite(loss)
+
+
+def test_any_diffusers_scheduler_class_name_works():
+    for name, cls in (("EulerDiscrete", EulerDiscreteScheduler), ("DDIMScheduler", DDIMScheduler)):
+        cfg = tiny_cfg(noise_scheduler_type=name)
+        sched = make_scheduler(cfg)
+        assert type(sched) is cls
+    # a sigma-space scheduler: training sees the same variance-preserving sample as DDIM's
+    cfg = tiny_cfg(noise_scheduler_type="EulerDiscrete")
+    euler, ddim = make_scheduler(cfg), make_scheduler(tiny_cfg())
+    x0, eps, t = torch.rand(3, 6, 3), torch.randn(3, 6, 3), torch.tensor([0, 50, 99])
+    torch.testing.assert_close(diffusion.add_noise(euler, x0, eps, t), ddim.add_noise(x0, eps, t))
+    model = SpecialistModel(cfg).eval()
+    randomize(model)
+    out = sample(model, euler, make_cond(), generator=torch.Generator().manual_seed(0), inference="eager")
+    assert torch.isfinite(out).all()
+
+
+def test_unknown_noise_scheduler_type_is_a_config_error():
+    with pytest.raises(ValueError, match="noise_scheduler_type 'Foo' is not a diffusers scheduler"):
+        tiny_cfg(noise_scheduler_type="Foo")
+    with pytest.raises(ValueError, match="noise_scheduler_type 'FlowMatchEulerDiscrete'.*not a DDPM-style"):
+        tiny_cfg(noise_scheduler_type="FlowMatchEulerDiscrete")
+    d = tiny_cfg().to_dict()
+    with pytest.raises(ValueError, match="noise_scheduler_type"):
+        SpecialistConfig.from_dict({**d, "noise_scheduler_type": "DDIMM"})
+
+
+def test_old_config_without_scheduler_type_loads_as_ddim():
+    d = cpu(["observation.images.a"]).to_dict()
+    assert d["noise_scheduler_type"] == "DDIM"
+    del d["noise_scheduler_type"]  # a checkpoint saved before the field existed
+    cfg = SpecialistConfig.from_dict(d)
+    assert cfg.noise_scheduler_type == "DDIM" and cfg == cpu(["observation.images.a"])
+    sched = make_scheduler(cfg)
+    # exactly the scheduler built before the seam existed (timestep spacing included)
+    before = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
+                           clip_sample=True, clip_sample_range=1.0, set_alpha_to_one=True, steps_offset=0)
+    assert type(sched) is DDIMScheduler and dict(sched.config) == dict(before.config)
+    sched.set_timesteps(5)
+    before.set_timesteps(5)
+    assert torch.equal(sched.timesteps, before.timesteps)
+    with pytest.raises(ValueError, match=r"unknown fields \['colour', 'layerz'\]"):
+        SpecialistConfig.from_dict({**d, "layerz": 3, "colour": 1})
+    bad = dict(d, sensors=[dict(d["sensors"][0], widht=3)])
+    with pytest.raises(ValueError, match=r"sensor config: unknown fields \['widht'\]"):
+        SpecialistConfig.from_dict(bad)
+
+
+# --- config validation ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw,field",
+    [(dict(layers=0), "layers"), (dict(chunk_size=2.5), "chunk_size"), (dict(heads=3), "width"),
+     (dict(num_inference_steps=101), "num_inference_steps"), (dict(prediction_type="x0"), "prediction_type"),
+     (dict(proprio_drop_prob=1.5), "proprio_drop_prob"), (dict(dropout=-0.1), "dropout"),
+     (dict(guidance_scale=-1.0), "guidance_scale"), (dict(beta_schedule="cosine"), "beta_schedule"),
+     (dict(use_proprio="yes"), "use_proprio"), (dict(aggregation_m=-0.1), "aggregation_m"),
+     (dict(guided_conditions=("proprio", "colour")), "guided_conditions"), (dict(mlp_ratio=0), "mlp_ratio"),
+     (dict(sensors=[SensorConfig(name="a"), SensorConfig(name="a")]), "sensors")],
+)
+def test_specialist_config_errors_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=rf"specialist config: {field} must be"):
+        SpecialistConfig(**kw)
+
+
+@pytest.mark.parametrize(
+    "kw,field",
+    [(dict(name=""), "name"), (dict(patch_size=0), "patch_size"), (dict(channels=0), "channels"),
+     (dict(width=100, heads=8, image_size=32, patch_size=8), "width"), (dict(resampler_tokens=0), "resampler_tokens"),
+     (dict(encoder="hf"), "pretrained_path"), (dict(mlp_ratio=float("nan")), "mlp_ratio")],
+)
+def test_sensor_config_errors_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=rf"{field} must be"):
+        SensorConfig(**{"name": "x", **kw})
+
+
+def test_configs_validate_on_construction_and_document_every_field():
+    cfg = preset("cpu")
+    cfg.layers = -1  # mutated after construction: validate() is still there to call
+    with pytest.raises(ValueError, match="layers must be a positive integer, got -1"):
+        cfg.validate()
+    cfg = preset("paper")
+    cfg.sensors[0].image_size = 100
+    with pytest.raises(ValueError, match="image_size must be a multiple of patch_size 16"):
+        cfg.validate()
+    assert SpecialistConfig(guided_conditions=["latents"]).guided_conditions == ("latents",)
+    for cls in (SensorConfig, SpecialistConfig):
+        args = cls.__doc__.split("Args:")[1]
+        for f in dataclasses.fields(cls):
+            assert f"\n        {f.name}: " in args, (cls.__name__, f.name)

@@ -11,7 +11,7 @@ from helpers import write_synthetic_dataset
 from robodual.policies import from_pretrained
 from robodual.training import train_specialist as ts
 from robodual.training.checkpoint import latest_checkpoint
-from robodual.training.config import TrainConfig
+from robodual.training.config import SpecialistTrainConfig
 
 TINY = {"layers": 1, "width": 32, "heads": 2}
 
@@ -22,7 +22,7 @@ def dataset(tmp_path_factory):
 
 
 def cfg(dataset, out, steps=6, **kw):
-    return TrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2,
+    return SpecialistTrainConfig(dataset=str(dataset), out=str(out), steps=steps, batch_size=4, save_every=2,
                        logger="none", random_shift=1, overrides=dict(TINY), **kw)
 
 

@@ -6,7 +6,7 @@ import torch
 from safetensors.torch import save_file
 
 from robodual.training import train_specialist as ts
-from robodual.training.config import TrainConfig
+from robodual.training.config import SpecialistTrainConfig
 
 dataset, out, dump = sys.argv[1:4]
 torch.set_num_threads(1)
@@ -21,7 +21,7 @@ class Capture(orig):
 
 
 ts.SpecialistPolicy = Capture
-tc = TrainConfig(dataset=dataset, out=out, steps=3, batch_size=4, save_every=3, logger="none", random_shift=1,
+tc = SpecialistTrainConfig(dataset=dataset, out=out, steps=3, batch_size=4, save_every=3, logger="none", random_shift=1,
                  overrides={"layers": 1, "width": 32, "heads": 2})
 ts.train_specialist(tc, progress=False)
 rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else int(__import__("os").environ.get("RANK", 0))

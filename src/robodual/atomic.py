@@ -52,19 +52,36 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
 
 
-def atomic_write_json(obj, path: str | Path, *, indent: int = 2) -> None:
-    """Write JSON to a temporary file, fsync it, and rename it over `path`."""
-    import json
-
+@contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside `path` for the block to write a file to; when the block succeeds
+    that file is fsynced and renamed over `path`, and when it fails it is removed and `path` is left
+    as it was. E.g. ``with atomic_file(p) as tmp: pq.write_table(table, tmp)``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=indent, ensure_ascii=False, default=json_default)
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def atomic_write_json(obj, path: str | Path, *, indent: int = 2) -> None:
+    """Write JSON to a temporary file, fsync it, and rename it over `path`."""
+    import json
+
+    with atomic_file(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=indent, ensure_ascii=False, default=json_default)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write text to a temporary file, fsync it, and rename it over `path`."""
+    with atomic_file(path) as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")

@@ -43,7 +43,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     from .envs.collect import collect
     from .evaluation.rollout import evaluate
     from .policies import from_pretrained
-    from .training.config import TrainConfig
+    from .training.config import SpecialistTrainConfig
     from .training.train_specialist import train_specialist
 
     if threads:
@@ -63,9 +63,9 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     run = out / "specialist"
     print(f"[2/3] training the cpu-preset specialist for {plan.steps} steps -> {run}")
     t1 = time.perf_counter()
-    tc = TrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
-                     lr=plan.lr, save_every=max(1, plan.steps // 6),
-                     overrides={"guidance_scale": plan.guidance_scale})
+    tc = SpecialistTrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
+                                lr=plan.lr, save_every=max(1, plan.steps // 6),
+                                overrides={"guidance_scale": plan.guidance_scale})
     train_specialist(tc, resume=(run / "train_config.json").exists())
     times["train_s"] = time.perf_counter() - t1
 

@@ -1,6 +1,6 @@
 """Datasets in LeRobot's v3.0 format (reading and writing without the ``lerobot`` package)."""
 
-from .lerobot_format import CODEBASE_VERSION, LeRobotDataset, LeRobotDatasetWriter
+from .lerobot import CODEBASE_VERSION, LeRobotDataset, LeRobotDatasetWriter
 from .stats import NormStats, aggregate_stats, compute_stats
 
 __all__ = [

@@ -262,6 +262,13 @@ class NormStats:
 
     # -- construction / serialization --------------------------------------------------------
     @classmethod
+    def identity(cls, dim: int) -> NormStats:
+        """Stats under which [-1, 1] maps to itself (min_max) and normalisation is the identity
+        (mean_std): for models with random weights, in benchmarks and tests."""
+        z = np.zeros(int(dim))
+        return cls(mean=z, std=z + 1, min=z - 1, max=z + 1)
+
+    @classmethod
     def from_stats(cls, stats: dict[str, Any], mode: str = "min_max", eps: float = 1e-8) -> NormStats:
         """From one feature's stats dict (as in ``LeRobotDataset.stats[key]``)."""
         missing = [k for k in ("mean", "std", "min", "max") if k not in stats]

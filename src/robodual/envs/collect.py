@@ -158,7 +158,7 @@ def collect(
     """
     from tqdm.auto import tqdm
 
-    from robodual.data.lerobot_format import LeRobotDatasetWriter
+    from robodual.data import LeRobotDatasetWriter
 
     if int(episodes) < 0:
         raise ValueError(f"episodes must be >= 0, got {episodes}")

@@ -23,8 +23,8 @@ from ..data.stats import NormStats
 from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
 from ..records import SpecialistCondition
 from ..specialist import diffusion as _diffusion
+from ..specialist import inference as _inference
 from ..specialist.configuration import preset as make_preset
-from ..specialist.layers import reference_inference
 
 ACTION_DIM = 7
 PROPRIO_DIM = 8
@@ -45,11 +45,6 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def _stats(dim: int) -> NormStats:
-    z = np.zeros(dim)
-    return NormStats(mean=z, std=z + 1, min=z - 1, max=z + 1)
-
-
 def build_policy(preset: str, *, image_size: int | None = None, cameras: int = 1, seed: int = 0) -> SpecialistPolicy:
     """A randomly initialised policy for the preset (action_dim 7, proprio_dim 8, latent_dim 384)."""
     if cameras < 1:
@@ -61,7 +56,7 @@ def build_policy(preset: str, *, image_size: int | None = None, cameras: int = 1
             s.image_size = image_size
         cfg.validate()
     torch.manual_seed(seed)
-    stats = {"action": _stats(ACTION_DIM), "observation.state": _stats(PROPRIO_DIM)}
+    stats = {"action": NormStats.identity(ACTION_DIM), "observation.state": NormStats.identity(PROPRIO_DIM)}
     return SpecialistPolicy(SpecialistPolicyConfig(specialist=cfg), stats).eval()
 
 
@@ -93,7 +88,8 @@ def bench_specialist(
     for the run (restored afterwards). dtype "bfloat16" converts the model and the condition to
     bf16, "bfloat16-sensors" only the sensor encoders + resamplers (neither is the paper's
     precision: `precision_check` reports the deviation of sampled chunks from float32). baseline=True also times the plain
-    module code (no inference fast paths, diffusers' `DDIMScheduler.step`) in the same process.
+    module code (`sample(..., inference="eager")`: no inference fast paths, the scheduler's own
+    `step`) in the same process; "inference" says which path the timed step took.
 
     Returned keys: step_ms (median) / step_ms_p90 of the whole control step; encode_ms (uint8 ->
     float, sensor encoders + resamplers, condition tokens and cross-attention K/V of both
@@ -139,13 +135,18 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
     def step():  # == SpecialistPolicy.predict_chunk(build_condition(...))
         return policy.predict_chunk(condition(), generator=noise_gen)
 
+    # the path predict_chunk takes (the policy's `inference`, "auto" by default), for the parts too
+    fast = _diffusion.use_fast_path(model, policy.scheduler, getattr(policy, "inference", "auto"))
+    path = "fast" if fast else "eager"
+
     def encode():
         with torch.inference_mode():
-            return _diffusion.encode_for_sampling(model, condition())
+            return _diffusion.encode_for_sampling(model, condition(), inference=path)
 
     def sensors():
         with torch.inference_mode():
-            return model.encode_sensors(condition().images)
+            images = condition().images
+            return _inference.encode_sensors(model, images) if fast else model.encode_sensors(images)
 
     with torch.inference_mode():
         enc, use_cfg = encode()
@@ -153,12 +154,11 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
 
     def denoise():
         with torch.inference_mode():
-            return _diffusion.denoise_loop(model, policy.scheduler, enc, x0, use_cfg=use_cfg)
+            return _diffusion.denoise_loop(model, policy.scheduler, enc, x0, use_cfg=use_cfg, inference=path)
 
-    def reference_step():
-        with reference_inference():
-            cond = condition()
-            return policy.stats["action"].unnormalize(_reference_sample(model, policy.scheduler, cond, noise_gen).float())
+    def reference_step():  # the plain module code and the scheduler's own step
+        x = _diffusion.sample(model, policy.scheduler, condition(), noise_gen, inference="eager")
+        return policy.stats["action"].unnormalize(x.float())
 
     fns = {"step": step, "encode": encode, "sensor": sensors, "denoise": denoise}
     if baseline:
@@ -192,6 +192,7 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
         "cameras": len(cfg.sensors),
         "threads": torch.get_num_threads(),
         "dtype": dtype,
+        "inference": path,
         "repeats": repeats,
         "warmup": warmup,
         "torch_version": torch.__version__,
@@ -240,30 +241,6 @@ def _precision_check(policy: SpecialistPolicy, dtype: str, seed: int = 0) -> dic
     return {"max_abs_err": float(err.max()), "mean_abs_err": float(err.mean()), "samples": 4}
 
 
-@torch.no_grad()
-def _reference_sample(model, scheduler, cond, generator) -> torch.Tensor:
-    """The sampling loop as written before the inference fast paths (plain module code and
-    diffusers' DDIMScheduler.step); only for baseline timings."""
-    cfg = model.cfg
-    scale = cfg.guidance_scale
-    B, device = cond.batch_size, cond.proprio.device
-    sensor_tokens = model.encode_sensors(cond.images)
-    enc = model.encode_condition(cond, sensor_tokens=sensor_tokens)
-    use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
-    if use_cfg:
-        uncond = model.encode_condition(cond, _diffusion.guidance_drop(cfg, B, device), sensor_tokens=sensor_tokens)
-        enc = enc.repeat_for_guidance(uncond)
-    x = torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=generator, device=device, dtype=enc.cond_vec.dtype)
-    scheduler.set_timesteps(cfg.num_inference_steps, device=device)
-    for t in scheduler.timesteps:
-        inp = torch.cat([x, x]) if use_cfg else x
-        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
-        if use_cfg:
-            out = _diffusion.guided(*out.chunk(2), scale)
-        x = scheduler.step(out, t, x, generator=generator).prev_sample
-    return x
-
-
 def bench_generalist(path: str | None = None, *, threads: int | None = None, repeats: int = 20, warmup: int = 3,
                      instruction: str = "open the drawer") -> dict:
     """Median time to decode one action chunk at batch 1 (greedy, with the backend's KV cache).
@@ -271,8 +248,7 @@ def bench_generalist(path: str | None = None, *, threads: int | None = None, rep
     path: a trained generalist (run or policy directory); default: a randomly initialised tiny
     generalist of the size the project trains for Meta-World (timing does not depend on weights).
     """
-    from ..data.stats import NormStats
-    from ..generalist.configuration import TINY_DEFAULTS, GeneralistConfig
+    from ..generalist.configuration import TinyGeneralistConfig
     from ..generalist.tiny import TinyGeneralist
     from ..policies.generalist_policy import GeneralistPolicy
 
@@ -283,10 +259,8 @@ def bench_generalist(path: str | None = None, *, threads: int | None = None, rep
         if path:
             gen = GeneralistPolicy.from_pretrained(path).generalist
         else:
-            cfg = GeneralistConfig(backend="tiny", action_dim=4, image_keys=["observation.images.topview"],
-                                   image_size=64, **TINY_DEFAULTS)
-            stats = {"action": NormStats(mean=np.zeros(4), std=np.ones(4), min=-np.ones(4), max=np.ones(4))}
-            gen = TinyGeneralist(cfg, stats)
+            cfg = TinyGeneralistConfig(action_dim=4, image_keys=["observation.images.topview"], image_size=64)
+            gen = TinyGeneralist(cfg)
         gen.eval()
         cfg = gen.config
         rng = np.random.default_rng(0)

@@ -12,7 +12,7 @@ Three phases, all in one invocation on the same machine:
    does, and the fastest way to re-plan every step); `generalist_only_chunk_hz` decodes the whole
    k_g chunk per call, as the dual system's generalist does.
 
-The default generalist is a timing configuration of realistic size (runtime/factories.py:
+The default generalist is a timing configuration of realistic size (evaluation/timing_generalist.py:
 TIMING_CONFIG, ~300M parameters, random weights: decoding time does not depend on them).
 """
 
@@ -26,11 +26,12 @@ import torch
 from ..envs.base import STATE_KEY
 from ..policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
 from ..runtime.dual_runtime import DualRuntime
-from ..runtime.factories import TIMING_CONFIG, timing_generalist
+from .timing_generalist import TIMING_CONFIG, timing_generalist
 from ..runtime.timing import percentiles
 from ..runtime.worker import ProcessWorker, WorkerSpec
 from ..specialist.configuration import preset as make_preset
-from .bench import _cpu_name, _stats
+from ..data.stats import NormStats
+from .bench import _cpu_name
 
 IMAGE_KEY = "observation.images.rgb"
 PROPRIO_DIM = 8
@@ -40,7 +41,7 @@ def _specialist(preset: str, action_dim: int, latent_dim: int, image_key: str, s
     cfg = make_preset(preset, sensor_names=[image_key], action_dim=action_dim, proprio_dim=PROPRIO_DIM,
                       latent_dim=latent_dim)
     torch.manual_seed(seed)
-    stats = {"action": _stats(action_dim), STATE_KEY: _stats(PROPRIO_DIM)}
+    stats = {"action": NormStats.identity(action_dim), STATE_KEY: NormStats.identity(PROPRIO_DIM)}
     return SpecialistPolicy(SpecialistPolicyConfig(specialist=cfg), stats).eval()
 
 
@@ -62,11 +63,11 @@ def bench_dual(
     threads_alone = threads_alone or generalist_threads + specialist_threads
     old_threads = torch.get_num_threads()
     if generalist:
-        from ..policies.base import resolve_policy_dir
+        from ..policies.pretrained import resolve_policy_dir
 
         gpath = str(resolve_policy_dir(generalist))
-        spec = WorkerSpec("robodual.runtime.factories:load_generalist", {"path": gpath}, threads=generalist_threads)
-        from ..runtime.factories import load_generalist
+        spec = WorkerSpec("robodual.policies.generalist_policy:load_generalist", {"path": gpath}, threads=generalist_threads)
+        from ..policies.generalist_policy import load_generalist
 
         def build(**overrides):
             g = load_generalist(gpath)
@@ -74,7 +75,7 @@ def bench_dual(
                 g.config.chunk_size = overrides["chunk_size"]  # decode fewer steps (same weights)
             return g
     else:
-        spec = WorkerSpec("robodual.runtime.factories:timing_generalist", {"image_key": IMAGE_KEY},
+        spec = WorkerSpec("robodual.evaluation.timing_generalist:timing_generalist", {"image_key": IMAGE_KEY},
                           threads=generalist_threads)
 
         def build(**overrides):

@@ -37,19 +37,10 @@ import torch
 import torch.nn.functional as F
 from transformers import LogitsProcessor, LogitsProcessorList
 
-from .. import __version__
-from ..atomic import atomic_directory
-from ..data.stats import NormStats
-from ..policies.base import (
-    CONFIG_NAME,
-    STATS_NAME,
-    read_policy_config,
-    resolve_policy_dir,
-)
 from ..records import GeneralistOutput
 from .action_tokenizer import ActionTokenizer
 from .base import Generalist
-from .configuration import GeneralistConfig
+from .configuration import HFGeneralistConfig
 
 ADAPTER_DIR = "adapter"  # LoRA: peft's adapter_config.json + adapter_model.safetensors
 MODEL_DIR = "model"  # full fine-tuning: the whole model (safetensors) and its processor
@@ -103,7 +94,7 @@ def _load_processor(d: Path, trust_remote_code: bool):
     return proc, tok
 
 
-def _load_model(d: Path, cfg: GeneralistConfig, dtype: torch.dtype):
+def _load_model(d: Path, cfg: HFGeneralistConfig, dtype: torch.dtype):
     import transformers
 
     kw: dict = {"dtype": dtype, "trust_remote_code": cfg.trust_remote_code}
@@ -188,22 +179,16 @@ class _ChunkConstraint(LogitsProcessor):
 class HFGeneralist(Generalist):
     """images: key -> uint8 (B, H, W, 3) (or float (B, 3, H, W) in [0, 1]); actions normalised to [-1, 1].
 
-    `stats` (feature key -> NormStats) and `extra` (free-form provenance) travel with the checkpoint.
     `device=None` picks CUDA when available. Weights: bf16 on CUDA, fp32 on CPU (`config.dtype`).
     """
 
-    def __init__(self, config: GeneralistConfig, stats: dict[str, NormStats] | None = None,
-                 extra: dict | None = None, action_key: str = "action", device: str | torch.device | None = None,
+    def __init__(self, config: HFGeneralistConfig, device: str | torch.device | None = None,
                  *, _weights_dir: str | Path | None = None, _adapter_dir: str | Path | None = None,
                  _trainable: bool = True):
         super().__init__()
-        if config.backend != "hf":
-            raise ValueError(f"HFGeneralist needs backend 'hf', got {config.backend!r}")
-        config.validate()
+        if not isinstance(config, HFGeneralistConfig):
+            raise ValueError(f"HFGeneralist needs an HFGeneralistConfig, got {type(config).__name__}")
         self.config = config
-        self.stats = dict(stats or {})
-        self.extra = dict(extra or {})
-        self.action_key = action_key
         dev = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
         self.dtype = _resolve_dtype(config.dtype, dev)
 
@@ -456,9 +441,12 @@ class HFGeneralist(Generalist):
             acc = (pred == targets)[is_action].float().mean() if bool(is_action.any()) else loss.new_zeros(())
         return loss, acc
 
-    def compute_loss(self, images: dict, instructions: list[str], actions: torch.Tensor,
-                     action_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self(images, instructions, actions, action_mask)
+    def compute_loss(self, batch: dict, model: torch.nn.Module | None = None) -> tuple[torch.Tensor, dict]:
+        """See `Generalist.compute_loss`; the VLM tokenizes the instruction itself."""
+        images = {k: torch.as_tensor(v) for k, v in batch["images"].items()}
+        loss, acc = (model or self)(images, batch["instructions"], batch["actions"].to(self.device),
+                                    batch.get("action_mask"), return_accuracy=True)
+        return loss, {"token_accuracy": acc}
 
     # --- inference ----------------------------------------------------------------------------------
     def _layer(self, hidden: tuple) -> torch.Tensor:
@@ -532,55 +520,28 @@ class HFGeneralist(Generalist):
         return GeneralistOutput(actions=self.decode_actions(ids[:, :, :A]).float(), latents=latents.float(),
                                 latents_mask=mask)
 
-    # --- persistence --------------------------------------------------------------------------------
-    def config_dict(self) -> dict:
-        return {
-            "policy_type": "generalist",
-            "backend": "hf",
-            "robodual_version": __version__,
-            "model_path": str(Path(self.config.model_path).expanduser().resolve()),
-            "weights": self.finetune,  # "lora": adapter/, "full": model/, "frozen": model_path as is
-            "generalist": self.config.to_dict(),
-            "action_key": self.action_key,
-            "extra": self.extra,
-        }
-
-    def save_pretrained(self, path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
-        """config.json + (LoRA adapter in adapter/ | full weights and processor in model/) + normalization.json,
-        written to a temp dir and renamed into place. `state_dict`: this module's keys (e.g. EMA weights)."""
-        path = Path(path)
-        with atomic_directory(path) as tmp:
-            (tmp / CONFIG_NAME).write_text(json.dumps(self.config_dict(), indent=2))
-            sd = None
-            if state_dict is not None:
-                sd = {k[len("model."):]: v for k, v in state_dict.items() if k.startswith("model.")}
-            if self.finetune == "lora":
-                self.model.save_pretrained(str(tmp / ADAPTER_DIR), state_dict=sd, safe_serialization=True)
-            elif self.finetune == "full":
-                self.core.save_pretrained(str(tmp / MODEL_DIR), state_dict=sd, safe_serialization=True)
-                self.processor.save_pretrained(str(tmp / MODEL_DIR))
-            (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-        return path
+    # --- persistence (the policy directory belongs to GeneralistPolicy) --------------------------
+    def save_weights(self, directory: Path, state_dict: dict[str, torch.Tensor] | None = None) -> dict:
+        """The LoRA adapter in adapter/, or the full weights and processor in model/, or nothing for a
+        frozen model. `state_dict`: this module's keys (e.g. EMA weights)."""
+        directory = Path(directory)
+        sd = None
+        if state_dict is not None:
+            sd = {k[len("model."):]: v for k, v in state_dict.items() if k.startswith("model.")}
+        if self.finetune == "lora":
+            self.model.save_pretrained(str(directory / ADAPTER_DIR), state_dict=sd, safe_serialization=True)
+        elif self.finetune == "full":
+            self.core.save_pretrained(str(directory / MODEL_DIR), state_dict=sd, safe_serialization=True)
+            self.processor.save_pretrained(str(directory / MODEL_DIR))
+        # "lora": adapter/, "full": model/, "frozen": model_path as is
+        return {"model_path": str(Path(self.config.model_path).expanduser().resolve()), "weights": self.finetune}
 
     @classmethod
-    def from_pretrained(cls, path, device: str | torch.device | None = "cpu", trainable: bool = False,
-                        model_path: str | None = None) -> "HFGeneralist":
-        """Load a saved hf generalist. LoRA checkpoints need the base model at the saved model_path (or
-        `model_path=`); full ones are self-contained. `trainable=True` keeps the weights trainable."""
-        d = resolve_policy_dir(path)
-        raw = read_policy_config(d)
-        if raw["policy_type"] != "generalist" or raw.get("backend") != "hf":
-            raise ValueError(f"{d} holds a {raw['policy_type']!r} policy (backend {raw.get('backend')!r}), "
-                             "not an hf generalist")
-        try:
-            cfg_d = dict(raw["generalist"])
-            if model_path is not None:
-                cfg_d["model_path"] = str(model_path)
-            config = GeneralistConfig.from_dict(cfg_d)
-            stats = {k: NormStats.from_dict(v) for k, v in json.loads((d / STATS_NAME).read_text()).items()}
-            weights = raw["weights"]
-        except (KeyError, TypeError, json.JSONDecodeError, FileNotFoundError) as e:
-            raise ValueError(f"incompatible or corrupt checkpoint at {d}: {type(e).__name__}: {e}") from None
+    def load(cls, config: HFGeneralistConfig, directory: Path, saved: dict, device="cpu",
+             trainable: bool = False) -> "HFGeneralist":
+        """LoRA checkpoints need the base model at config.model_path; full ones are self-contained."""
+        d = Path(directory)
+        weights = saved["weights"]
         kw: dict = {"_trainable": trainable}
         if weights == "lora":
             if not (d / ADAPTER_DIR / "adapter_config.json").is_file():
@@ -590,9 +551,7 @@ class HFGeneralist(Generalist):
             kw["_weights_dir"] = d / MODEL_DIR
         elif weights != "frozen":
             raise ValueError(f"checkpoint {d}: unknown weights kind {weights!r}")
-        model = cls(config, stats, extra=raw.get("extra", {}), action_key=raw.get("action_key", "action"),
-                    device=device, **kw)
-        return model.eval()
+        return cls(config, device=device, **kw).eval()
 
 
 def _stack_left_padded(rows: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]):

@@ -18,55 +18,34 @@ and to SEP at separator positions.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .. import __version__
-from ..atomic import atomic_directory
-from ..data.stats import NormStats
-from ..policies.base import (
-    CONFIG_NAME,
-    STATS_NAME,
-    WEIGHTS_NAME,
-    read_policy_config,
-    resolve_policy_dir,
-)
+from ..common.images import images_to_tensor
+from ..common.text import shared_text_embedder
+from ..common.weights import load_weights, save_weights
 from ..records import GeneralistOutput
 from ..specialist.configuration import SensorConfig
-from ..specialist.encoders import ViTEncoder
+from ..specialist.modeling import ViTEncoder
 from .action_tokenizer import ActionTokenizer
 from .base import Generalist
-from .configuration import GeneralistConfig
+from .configuration import TinyGeneralistConfig
 
+WEIGHTS_NAME = "model.safetensors"
 PAD_ID, BOS_ID, SEP_ID = 0, 1, 2
 N_SPECIAL = 3
 KV = tuple[torch.Tensor, torch.Tensor]
 
 
 def prepare_images(images: dict, keys: list[str], size: int, device: torch.device) -> list[torch.Tensor]:
-    """Each camera: uint8 (B, H, W, 3) / (H, W, 3) array or tensor, or float (B, 3, H, W) in [0, 1]
-    (already converted, e.g. augmented) -> float (B, 3, size, size)."""
-    from ..policies.specialist_policy import images_to_tensor
-
-    out = []
-    for k in keys:
-        if k not in images:
-            raise KeyError(f"generalist input is missing image {k!r}; it needs {keys}")
-        x = images[k]
-        if isinstance(x, torch.Tensor) and x.is_floating_point() and x.ndim == 4 and x.shape[1] == 3:
-            x = x.to(device)
-            if x.shape[-2:] != (size, size):
-                x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-        else:
-            x = images_to_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, size, device)
-        out.append(x)
-    return out
+    """Each camera's images (see `images_to_tensor`) -> float (B, 3, size, size)."""
+    missing = [k for k in keys if k not in images]
+    if missing:
+        raise KeyError(f"generalist input is missing images {missing}; it needs {keys}")
+    return [images_to_tensor(images[k], size, device) for k in keys]
 
 
 class Block(nn.Module):
@@ -95,22 +74,13 @@ class Block(nn.Module):
 
 
 class TinyGeneralist(Generalist):
-    """images: key -> uint8 (B, H, W, 3) (or float (B, 3, S, S) in [0, 1]); actions normalised to [-1, 1].
+    """images: key -> uint8 (B, H, W, 3) (or float (B, 3, S, S) in [0, 1]); actions normalised to [-1, 1]."""
 
-    `stats` (feature key -> NormStats, at least the action's) and `extra` (free-form provenance)
-    only travel with the checkpoint; the model itself works in normalised action space.
-    """
-
-    def __init__(self, config: GeneralistConfig, stats: dict[str, NormStats] | None = None,
-                 extra: dict | None = None, action_key: str = "action"):
+    def __init__(self, config: TinyGeneralistConfig):
         super().__init__()
-        if config.backend != "tiny":
-            raise ValueError(f"TinyGeneralist needs backend 'tiny', got {config.backend!r}")
-        config.validate()
+        if not isinstance(config, TinyGeneralistConfig):
+            raise ValueError(f"TinyGeneralist needs a TinyGeneralistConfig, got {type(config).__name__}")
         self.config = config
-        self.stats = dict(stats or {})
-        self.extra = dict(extra or {})
-        self.action_key = action_key
         self.tokenizer = ActionTokenizer(N_SPECIAL + config.n_bins, config.n_bins)
         self.vocab_size = self.tokenizer.vocab_size
         W = config.width
@@ -159,6 +129,10 @@ class TinyGeneralist(Generalist):
         return self.config.width
 
     @property
+    def augment_size(self) -> int:
+        return self.config.image_size
+
+    @property
     def device(self) -> torch.device:
         return self.pos.device
 
@@ -191,9 +165,7 @@ class TinyGeneralist(Generalist):
     @property
     def text(self):
         if self._text is None:
-            from ..policies.text_condition import TextEmbedder
-
-            self._text = TextEmbedder(self.config.text_model_path, self.config.text_max_tokens)
+            self._text = shared_text_embedder(self.config.text_model_path, self.config.text_max_tokens)
             if self._text.dim != self.config.text_dim:
                 raise ValueError(f"text encoder has width {self._text.dim}, the config says text_dim={self.config.text_dim}")
         return self._text
@@ -290,13 +262,12 @@ class TinyGeneralist(Generalist):
             acc = ((pred == ids) & act).sum().float() / act.sum().clamp_min(1)
         return loss, acc
 
-    def compute_loss(
-        self, images: dict, instructions: list[str], actions: torch.Tensor,
-        action_mask: torch.Tensor | None = None, model: nn.Module | None = None,
-    ) -> torch.Tensor:
-        """Next-token cross-entropy on the action tokens (and separators); `model`: e.g. the DDP wrapper."""
-        states, mask = self.encode_text(instructions)
-        return (model or self)(images, states, mask, actions.to(self.device), action_mask)
+    def compute_loss(self, batch: dict, model: nn.Module | None = None) -> tuple[torch.Tensor, dict]:
+        """See `Generalist.compute_loss`; the instruction goes through the frozen text encoder."""
+        states, mask = self.encode_text(batch["instructions"])
+        loss, acc = (model or self)(batch["images"], states, mask, batch["actions"].to(self.device),
+                                    batch.get("action_mask"), return_accuracy=True)
+        return loss, {"token_accuracy": acc}
 
     # --- inference ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -343,51 +314,17 @@ class TinyGeneralist(Generalist):
         self.last_token_ids = ids
         return GeneralistOutput(actions=actions.float(), latents=latents.float(), latents_mask=latents_mask)
 
-    # --- persistence --------------------------------------------------------------------------
-    def config_dict(self) -> dict:
-        return {
-            "policy_type": "generalist",
-            "backend": "tiny",
-            "robodual_version": __version__,
-            "generalist": self.config.to_dict(),
-            "action_key": self.action_key,
-            "extra": self.extra,
-        }
-
-    def save_pretrained(self, path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
-        """config.json + model.safetensors + normalization.json, written to a temp dir and renamed."""
-        path = Path(path)
-        with atomic_directory(path) as tmp:
-            (tmp / CONFIG_NAME).write_text(json.dumps(self.config_dict(), indent=2))
-            sd = state_dict if state_dict is not None else self.state_dict()
-            save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, str(tmp / WEIGHTS_NAME))
-            (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-        return path
+    # --- persistence (the policy directory belongs to GeneralistPolicy) ----------------------
+    def save_weights(self, directory: Path, state_dict: dict[str, torch.Tensor] | None = None) -> dict:
+        save_weights(state_dict if state_dict is not None else self, Path(directory) / WEIGHTS_NAME)
+        return {}
 
     @classmethod
-    def from_pretrained(cls, path, device: str = "cpu") -> "TinyGeneralist":
-        d = resolve_policy_dir(path)
-        raw = read_policy_config(d)
-        if raw["policy_type"] != "generalist" or raw.get("backend") != "tiny":
-            raise ValueError(f"{d} holds a {raw['policy_type']!r} policy (backend {raw.get('backend')!r}), "
-                             "not a tiny generalist")
-        try:
-            config = GeneralistConfig.from_dict(raw["generalist"])
-            stats = {k: NormStats.from_dict(v) for k, v in json.loads((d / STATS_NAME).read_text()).items()}
-            model = cls(config, stats, extra=raw.get("extra", {}), action_key=raw.get("action_key", "action"))
-        except (KeyError, TypeError, json.JSONDecodeError, FileNotFoundError) as e:
-            raise ValueError(f"incompatible or corrupt checkpoint at {d}: {type(e).__name__}: {e}") from None
-        try:
-            sd = load_file(str(d / WEIGHTS_NAME))
-        except Exception as e:  # safetensors raises several types for truncated files
-            raise ValueError(f"corrupt weights file {d / WEIGHTS_NAME}: {e}") from None
-        try:
-            missing, unexpected = model.load_state_dict(sd, strict=False)
-        except RuntimeError as e:
-            raise ValueError(f"checkpoint {d} does not match its config: {str(e).splitlines()[-1].strip()}") from None
-        if missing or unexpected:
-            raise ValueError(f"checkpoint {d} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
-        return model.to(device).eval()
+    def load(cls, config: TinyGeneralistConfig, directory: Path, saved: dict, device="cpu",
+             trainable: bool = False) -> "TinyGeneralist":
+        model = cls(config)
+        load_weights(model, Path(directory) / WEIGHTS_NAME)
+        return model.to(device)
 
 
 MODEL_CLASS = TinyGeneralist

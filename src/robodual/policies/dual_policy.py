@@ -9,6 +9,7 @@ a runtime from it: `robodual.runtime.make_runtime(policy, mode="process" | "simu
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,12 +18,18 @@ import torch
 from ..generalist.base import Generalist
 from ..generalist.fingerprint import generalist_fingerprint
 from ..records import GeneralistOutput
-from .base import resolve_policy_dir
 from .generalist_policy import GeneralistPolicy
+from .guard import check_observation
+from .pretrained import resolve_policy_dir
 from .specialist_policy import SpecialistPolicy
 
 
 class DualPolicy:
+    """A dual specialist and its generalist. Saved as the specialist's checkpoint
+    (`policy_type: "dual"`), which names the generalist's directory and fingerprint."""
+
+    kind = "dual"
+
     def __init__(self, specialist: SpecialistPolicy, generalist: Generalist, generalist_path: str | Path,
                  generalist_every: int | None = None):
         if not specialist.config.is_dual:
@@ -57,6 +64,13 @@ class DualPolicy:
         return self.specialist.proprio_dim
 
     @property
+    def state_key(self) -> str:
+        return self.specialist.state_key
+
+    def set_guidance_scale(self, scale: float) -> None:
+        self.specialist.set_guidance_scale(scale)
+
+    @property
     def image_size(self) -> int:
         return self.specialist.image_size
 
@@ -76,6 +90,7 @@ class DualPolicy:
         return out
 
     def select_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
+        check_observation(self, obs, state_margin=math.inf)  # before the generalist sees it
         if self._out is None or self._tick - self._out.tick >= self.generalist_every:
             self._out = self.generate(obs, instruction, self._tick)
         action = self.specialist.select_action(obs, instruction, generalist=self._out, age=self._tick - self._out.tick)

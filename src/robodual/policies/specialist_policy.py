@@ -1,51 +1,71 @@
-"""The specialist as a user-facing policy: normalisation, text conditioning, sampling,
-temporal aggregation, and Hugging Face-style save/load."""
+"""The specialist as a user-facing policy: normalisation, the one condition builder that training
+and inference share, text conditioning, sampling, temporal aggregation, and save/load (through
+`PreTrainedPolicy`)."""
 
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .. import __version__
-from ..atomic import atomic_directory
+from ..common.images import images_to_tensor
+from ..common.text import TextEmbedder, shared_text_embedder
+from ..common.weights import load_weights, save_weights
 from ..data.stats import NormStats
 from ..records import GeneralistOutput, SpecialistCondition
 from ..specialist.aggregation import TemporalAggregator
 from ..specialist.configuration import SpecialistConfig
-from ..specialist.diffusion import make_scheduler, sample, training_loss
+from ..specialist.diffusion import INFERENCE_MODES, make_scheduler, sample, training_loss
 from ..specialist.modeling import SpecialistModel
-from .base import (
-    CONFIG_NAME,
-    STATS_NAME,
-    WEIGHTS_NAME,
-    read_policy_config,
-    resolve_policy_dir,
-)
 from .conditioning import shifted_window
-from .text_condition import TextEmbedder
+from .guard import check_action, check_observation, state_bounds
+from .pretrained import WEIGHTS_NAME, PreTrainedPolicy
+
 
 
 @dataclass
 class SpecialistPolicyConfig:
+    """What a specialist checkpoint holds besides the model's own config.
+
+    Args:
+        specialist: the DiT's config (`specialist.configuration`).
+        state_key: dataset feature of the proprio state.
+        action_key: dataset feature of the action.
+        text_encoder_path: specialist-only: the frozen text encoder whose token states stand in for
+            the generalist's latents (None: the bundled all-MiniLM-L6-v2).
+        text_max_tokens: instruction tokens kept.
+        temporal_aggregation: average the overlapping chunks of the last steps (paper, section 3.2)
+            instead of executing each chunk open-loop.
+        generalist_path: dual system: the generalist the specialist was trained with (a policy
+            directory, never copied: a real VLA is many GB).
+        generalist_fingerprint: a fingerprint of that generalist's files, checked on load.
+        latency_max: the largest latency offset tau seen in training (None: no generalist).
+        extra: free-form provenance (dataset, preset, data image size).
+    """
+
     specialist: SpecialistConfig
     state_key: str = "observation.state"
     action_key: str = "action"
-    text_encoder_path: str | None = None  # None: the bundled all-MiniLM-L6-v2
+    text_encoder_path: str | None = None
     text_max_tokens: int = 32
     temporal_aggregation: bool = True
-    # Dual system: the generalist the specialist was trained with (a policy directory, never
-    # copied: a real VLA is many GB) and the fingerprint of its files, checked on load.
     generalist_path: str | None = None
     generalist_fingerprint: str | None = None
-    latency_max: int | None = None  # the largest offset tau seen in training (None: no generalist)
-    extra: dict = field(default_factory=dict)  # free-form provenance (dataset, preset)
+    latency_max: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.specialist, SpecialistConfig):
+            raise ValueError(f"specialist policy config: specialist must be a SpecialistConfig, got "
+                             f"{type(self.specialist).__name__}")
+        if self.text_max_tokens <= 0:
+            raise ValueError(f"specialist policy config: text_max_tokens must be > 0, got {self.text_max_tokens}")
+        if self.latency_max is not None and self.latency_max < 0:
+            raise ValueError(f"specialist policy config: latency_max must be >= 0, got {self.latency_max}")
 
     @property
     def is_dual(self) -> bool:
@@ -57,8 +77,6 @@ class SpecialistPolicyConfig:
 
     def to_dict(self) -> dict:
         return {
-            "policy_type": "dual" if self.is_dual else "specialist",
-            "robodual_version": __version__,
             "specialist": self.specialist.to_dict(),
             "state_key": self.state_key,
             "action_key": self.action_key,
@@ -78,36 +96,43 @@ class SpecialistPolicyConfig:
         return cls(**d)
 
 
-def images_to_tensor(images: np.ndarray | torch.Tensor, size: int, device: torch.device) -> torch.Tensor:
-    """uint8 (B, H, W, C) or (H, W, C) -> float (B, C, size, size) in [0, 1]."""
-    x = torch.as_tensor(images, device=device)
-    if x.ndim == 3:
-        x = x[None]
-    if x.ndim != 4:
-        raise ValueError(f"images must be (B, H, W, C) or (H, W, C), got shape {tuple(x.shape)}")
-    x = x.permute(0, 3, 1, 2).float().div_(255.0)
-    if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return x
-
-
 #: normalisation-stats key of the generalist's action space (its bins live in [-1, 1] of these).
 GENERALIST_ACTION_STATS = "generalist.action"
 
 
-class SpecialistPolicy(nn.Module):
-    def __init__(self, config: SpecialistPolicyConfig, stats: dict[str, NormStats]):
-        super().__init__()
+class SpecialistPolicy(PreTrainedPolicy, nn.Module):
+    """config + normalisation stats (feature key -> NormStats) + the DiT.
+
+    inference: how sampling runs ("auto": the fast path of `specialist.inference` when it covers
+    the model and scheduler, else the plain module code; "fast"; "eager": always the plain code).
+    """
+
+    policy_types = ("specialist", "dual")
+
+    def __init__(self, config: SpecialistPolicyConfig, stats: dict[str, NormStats], inference: str = "auto"):
+        nn.Module.__init__(self)
         for key in (config.action_key, config.state_key):
             if key not in stats:
                 raise ValueError(f"normalisation stats are missing {key!r}")
+        if inference not in INFERENCE_MODES:
+            raise ValueError(f"inference must be one of {INFERENCE_MODES}, got {inference!r}")
         self.config = config
         self.stats = stats
+        self.inference = inference
         self.model = SpecialistModel(config.specialist)
         self.scheduler = make_scheduler(config.specialist)
         self._text: TextEmbedder | None = None
         self.aggregator = TemporalAggregator(config.specialist.chunk_size, config.specialist.aggregation_m)
         self._queue: list[np.ndarray] = []
+        self.clipped_states = 0  # control steps whose state was clipped into the trained range
+
+    # --- the Policy protocol ------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        return "dual" if self.config.is_dual else "specialist"
+
+    def policy_type(self) -> str:
+        return self.kind
 
     @property
     def image_keys(self) -> list[str]:
@@ -122,6 +147,10 @@ class SpecialistPolicy(nn.Module):
         return self.config.specialist.proprio_dim
 
     @property
+    def state_key(self) -> str:
+        return self.config.state_key
+
+    @property
     def image_size(self) -> int:
         """Camera image size the policy was trained on (what the simulator should render)."""
         return int(self.config.extra.get("image_size") or self.config.specialist.sensors[0].image_size)
@@ -130,7 +159,18 @@ class SpecialistPolicy(nn.Module):
     def device(self) -> torch.device:
         return self.model.register.device
 
-    # --- conditioning -------------------------------------------------------------------------
+    @property
+    def guidance_scale(self) -> float:
+        return float(self.config.specialist.guidance_scale)
+
+    def set_guidance_scale(self, scale: float) -> None:
+        """Classifier-free guidance scale for sampling (1 = no guidance; the paper's is 3)."""
+        scale = float(scale)
+        if not np.isfinite(scale) or scale < 0:
+            raise ValueError(f"guidance_scale must be a finite number >= 0, got {scale}")
+        self.config.specialist.guidance_scale = scale
+
+    # --- conditioning: the one builder of training and inference ------------------------------
     def generalist_actions_to_specialist(self, actions: torch.Tensor) -> torch.Tensor:
         """Generalist bin centres (normalised by the generalist's stats) -> the specialist's action
         normalisation, so the two may be trained on data with different ranges."""
@@ -142,7 +182,7 @@ class SpecialistPolicy(nn.Module):
     @property
     def text(self) -> TextEmbedder:
         if self._text is None:
-            self._text = TextEmbedder(self.config.text_encoder_path, self.config.text_max_tokens)
+            self._text = shared_text_embedder(self.config.text_encoder_path, self.config.text_max_tokens)
         return self._text
 
     def text_latents(self, instructions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,12 +192,18 @@ class SpecialistPolicy(nn.Module):
     def build_condition(
         self,
         state: torch.Tensor,
-        images: dict[str, torch.Tensor],
+        images: dict[str, torch.Tensor | np.ndarray],
         instructions: list[str] | None = None,
         generalist: GeneralistOutput | None = None,
-        age: int = 0,
+        age: int | torch.Tensor = 0,
     ) -> SpecialistCondition:
-        """state: raw (B, P); images: key -> uint8 (B, H, W, C). Generalist latents replace the text."""
+        """The specialist's condition, for a control step and for a training batch alike.
+
+        state: raw (B, P); images: key -> uint8 (B, H, W, C), or float (B, C, S, S) in [0, 1]
+        (augmented in training); instructions: B strings, encoded as latents when there is no
+        generalist; generalist: its output for the frame it saw, `age` ticks (an int, or (B,) per
+        sample in training) before this one; its actions enter through the shifted window.
+        """
         cfg = self.config.specialist
         if state.shape[-1] != cfg.proprio_dim:
             raise ValueError(f"{self.config.state_key} has dim {state.shape[-1]}, the policy expects {cfg.proprio_dim}")
@@ -181,26 +227,18 @@ class SpecialistPolicy(nn.Module):
     # --- training -----------------------------------------------------------------------------
     def compute_loss(
         self, batch: dict, generator: torch.Generator | None = None, model: nn.Module | None = None
-    ) -> torch.Tensor:
-        """batch: state (B, P) raw, actions (B, k_s, A) raw, action_mask (B, k_s), images key -> (B, C, S, S)
-        float, latents/latents_mask (B, L, D)/(B, L) (already encoded), optionally
-        generalist_actions/_mask (B, k_s, A)/(B, k_s): the shifted window, in the generalist's
-        normalisation (remapped here, as in `build_condition`)."""
-        gen = batch.get("generalist_actions")
-        if gen is not None:
-            gen = self.generalist_actions_to_specialist(gen) * batch["generalist_actions_mask"][..., None]
-        cond = SpecialistCondition(
-            proprio=self.stats[self.config.state_key].normalize(batch["state"]),
-            images=batch["images"],
-            latents=batch.get("latents"),
-            latents_mask=batch.get("latents_mask"),
-            generalist_actions=gen,
-            generalist_actions_mask=batch.get("generalist_actions_mask"),
-        )
-        actions = self.stats[self.config.action_key].normalize(batch["actions"])
-        return training_loss(
+    ) -> tuple[torch.Tensor, dict]:
+        """Denoising loss of a batch: "state" (B, P) raw, "actions" (B, k_s, A) raw, "action_mask"
+        (B, k_s), "images" (as `build_condition` takes them), and "instructions" (B strings) or
+        "generalist" (a GeneralistOutput) with "age" ((B,) ticks). `model`: the module to call
+        (the DiT, or a DistributedDataParallel wrapper of it)."""
+        cond = self.build_condition(batch["state"], batch["images"], batch.get("instructions"),
+                                    batch.get("generalist"), batch.get("age", 0))
+        actions = self.stats[self.config.action_key].normalize(batch["actions"].to(self.device))
+        loss = training_loss(
             model or self.model, self.config.specialist, self.scheduler, actions, cond, batch.get("action_mask"), generator
         )
+        return loss, {}
 
     # --- inference ----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -210,7 +248,7 @@ class SpecialistPolicy(nn.Module):
     @torch.no_grad()
     def predict_chunk(self, cond: SpecialistCondition, generator: torch.Generator | None = None) -> torch.Tensor:
         """Un-normalised action chunk (B, k_s, A)."""
-        x = sample(self.model, self.scheduler, cond, generator=generator)
+        x = sample(self.model, self.scheduler, cond, generator=generator, inference=self.inference)
         return self.stats[self.config.action_key].unnormalize(x.float())
 
     @torch.no_grad()
@@ -220,10 +258,20 @@ class SpecialistPolicy(nn.Module):
     ) -> np.ndarray:
         if not self.config.temporal_aggregation and self._queue:
             return self._queue.pop(0)
-        state = torch.as_tensor(np.asarray(obs[self.config.state_key], dtype=np.float32))[None]
+        # refused: missing or malformed cameras, a state that is NaN/inf or beyond float32; clipped
+        # (and counted in `clipped_states`): a finite state outside the range training covered
+        check_observation(self, obs, state_margin=math.inf)
+        state = np.asarray(obs[self.config.state_key], dtype=np.float64)
+        bounds = state_bounds(self)
+        if bounds is not None and bounds[0].shape == state.shape:
+            clipped = np.clip(state, *bounds)
+            self.clipped_states += int(not np.array_equal(clipped, state))
+            state = clipped
+        state = torch.as_tensor(state.astype(np.float32))[None]
         images = {k: np.asarray(obs[k])[None] for k in self.image_keys}
         cond = self.build_condition(state, images, [instruction], generalist, age)
-        chunk = self.predict_chunk(cond)[0].cpu().numpy()
+        # a non-finite chunk is refused before it reaches the aggregation buffer
+        chunk = check_action(self.predict_chunk(cond)[0].cpu().numpy())
         if self.config.temporal_aggregation:
             self.aggregator.add(chunk)
             return self.aggregator.pop()
@@ -231,38 +279,16 @@ class SpecialistPolicy(nn.Module):
         return chunk[0]
 
     # --- persistence --------------------------------------------------------------------------
-    def save_pretrained(self, path: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
-        """Write config, weights and stats atomically (a temp dir renamed into place)."""
-        path = Path(path)
-        with atomic_directory(path) as tmp:
-            (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2))
-            sd = state_dict if state_dict is not None else self.model.state_dict()
-            save_file({k: v.detach().contiguous().cpu() for k, v in sd.items()}, str(tmp / WEIGHTS_NAME))
-            (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
-        return path
+    def config_dict(self) -> dict:
+        return self.config.to_dict()
+
+    def _save_weights(self, directory: Path, state_dict: dict[str, torch.Tensor] | None) -> None:
+        save_weights(state_dict if state_dict is not None else self.model, directory / WEIGHTS_NAME)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str = "cpu") -> "SpecialistPolicy":
-        d = resolve_policy_dir(path)
-        raw = read_policy_config(d)
-        if raw["policy_type"] not in ("specialist", "dual"):
-            raise ValueError(f"{d} holds a {raw['policy_type']!r} policy, not a specialist")
-        try:
-            config = SpecialistPolicyConfig.from_dict(raw)
-            stats = {k: NormStats.from_dict(v) for k, v in json.loads((d / STATS_NAME).read_text()).items()}
-        except (KeyError, TypeError, json.JSONDecodeError, FileNotFoundError) as e:
-            raise ValueError(f"incompatible or corrupt checkpoint at {d}: {type(e).__name__}: {e}") from None
-        policy = cls(config, stats)
-        try:
-            sd = load_file(str(d / WEIGHTS_NAME))
-        except Exception as e:  # safetensors raises several types for truncated files
-            raise ValueError(f"corrupt weights file {d / WEIGHTS_NAME}: {e}") from None
-        try:
-            missing, unexpected = policy.model.load_state_dict(sd, strict=False)
-        except RuntimeError as e:  # shape mismatches
-            raise ValueError(f"checkpoint {d} does not match its config: {str(e).splitlines()[-1].strip()}") from None
-        if missing or unexpected:
-            raise ValueError(
-                f"checkpoint {d} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}"
-            )
+    def _from_checkpoint(cls, d: Path, raw: dict, stats: dict[str, NormStats], device,
+                         inference: str = "auto") -> "SpecialistPolicy":
+        config = SpecialistPolicyConfig.from_dict(raw)
+        policy = cls(config, stats, inference=inference)
+        load_weights(policy.model, d / WEIGHTS_NAME)
         return policy.to(device).eval()

@@ -44,7 +44,7 @@ def make_runtime(
     period = 1.0 / control_hz
     if mode == "process":
         spec = worker_spec or WorkerSpec(
-            "robodual.runtime.factories:load_generalist", {"path": policy.generalist_path},
+            "robodual.policies.generalist_policy:load_generalist", {"path": policy.generalist_path},
             threads=generalist_threads or 1, device=str(policy.device),
         )
         channel = ProcessWorker(spec, hang_timeout_s=hang_timeout_s, standby=standby)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -61,6 +61,3 @@ def summarize(records: list[TickRecord], events: list[WorkerEvent] | None = None
         out["worker_events"] = kinds
     return out
 
-
-def record_dict(r: TickRecord) -> dict:
-    return asdict(r)

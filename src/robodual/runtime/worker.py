@@ -182,10 +182,6 @@ class ProcessWorker:
             self._start_spare()
 
     @property
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.is_alive()
-
-    @property
     def ready(self) -> bool:
         return self._ready
 

@@ -1,1 +1,3 @@
-"""The policy server (server.py) and its light client (client.py, numpy + msgpack + websockets only)."""
+"""The policy server (server.py; binding and exposure checks in net.py). The robot's client and
+the wire format live in their own distribution, `robodual-client` (import `robodual_client`,
+numpy + msgpack + websockets only), which the server imports, never the reverse."""

@@ -1,24 +1,122 @@
-"""Configuration of the DiT specialist (paper section 3.2, appendix A, Table 5).
+"""Configuration of the DiT specialist (paper section 3.2, appendices A and B, Table 5).
 
 Every hyper-parameter the paper names is a field whose default is the paper's value; `paper()`
 is exactly Table 5 and `cpu()` is a small variant that trains within minutes on two CPU cores.
+Both dataclasses validate themselves on construction (`__post_init__` calls `validate()`); call
+`validate()` again only after mutating a field.
 """
 
 from __future__ import annotations
 
+import inspect
+import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 ENCODERS = ("vit", "hf")
 GUIDABLE = ("proprio", "latents", "generalist_actions")
+PREDICTION_TYPES = ("sample", "epsilon", "v_prediction")
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+# Short names of the schedulers the project uses (LeRobot's diffusion config spells them so); any
+# other diffusers scheduler class is accepted by its class name, with or without "Scheduler".
+SCHEDULER_ALIASES = {
+    "DDIM": "DDIMScheduler",
+    "DDPM": "DDPMScheduler",
+    "DPMSolverMultistep": "DPMSolverMultistepScheduler",
+}
+_CHECKED_SCHEDULERS = set(SCHEDULER_ALIASES.values())  # known good, no diffusers import to validate
+
+
+def scheduler_class_name(name: str) -> str:
+    """"DDIM" / "DDIMScheduler" -> "DDIMScheduler" (the diffusers class name)."""
+    name = SCHEDULER_ALIASES.get(name, name)
+    return name if name.endswith("Scheduler") else name + "Scheduler"
+
+
+def scheduler_class(name: str) -> type:
+    """The diffusers scheduler class for `noise_scheduler_type`, or a ValueError saying why not.
+
+    A usable class is a diffusers `SchedulerMixin` with `add_noise`, `set_timesteps` and `step`
+    whose constructor takes num_train_timesteps, beta_schedule and prediction_type (the DDPM
+    family: DDIM, DDPM, DPM-Solver, UniPC, PNDM, Euler, ...; not flow-matching schedulers).
+    """
+    import diffusers
+
+    cls_name = scheduler_class_name(name)
+    cls = getattr(diffusers, cls_name, None)
+    if not (isinstance(cls, type) and issubclass(cls, diffusers.SchedulerMixin)):
+        raise ValueError(
+            f"specialist config: noise_scheduler_type {name!r} is not a diffusers scheduler "
+            f"(looked for diffusers.{cls_name}); expected one of {sorted(SCHEDULER_ALIASES)} or a diffusers "
+            "scheduler class name such as 'UniPCMultistepScheduler'"
+        )
+    params = inspect.signature(cls.__init__).parameters
+    missing = [p for p in ("num_train_timesteps", "beta_schedule", "prediction_type") if p not in params]
+    lacks = [m for m in ("add_noise", "set_timesteps", "step") if not callable(getattr(cls, m, None))]
+    if missing or lacks:
+        raise ValueError(
+            f"specialist config: noise_scheduler_type {name!r} ({cls_name}) is not a DDPM-style noise scheduler "
+            f"(constructor lacks {missing}, methods lack {lacks}); expected a scheduler like DDIM, DDPM or DPMSolverMultistep"
+        )
+    return cls
+
+
+def _fail(owner: str, name: str, expected: str, value: Any) -> None:
+    raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
+
+
+def _positive_int(owner: str, obj: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            _fail(owner, name, "a positive integer", v)
+
+
+def _positive_float(owner: str, obj: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            _fail(owner, name, "a positive number", v)
+
+
+def _bool(owner: str, obj: Any, *names: str) -> None:
+    for name in names:
+        if not isinstance(getattr(obj, name), bool):
+            _fail(owner, name, "True or False", getattr(obj, name))
+
+
+def _probability(owner: str, obj: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
+            _fail(owner, name, "a probability in [0, 1)", v)
 
 
 @dataclass
 class SensorConfig:
-    """One image-like sensor: its own encoder followed by a perceiver resampler.
+    """One image-like sensor: its own encoder followed by a perceiver resampler (section 3.2).
 
-    name is the dataset feature key (e.g. "observation.images.corner2"). encoder "vit" trains a
-    ViT from scratch; "hf" loads a frozen pretrained vision model (e.g. DINO) from a local path.
+    Args:
+        name: the dataset feature key of the sensor, e.g. "observation.images.corner2"; unique
+            within a SpecialistConfig.
+        channels: input channels (3 for RGB; depth or tactile maps have their own count; the
+            ViT's patchify layer takes any, section 3.2).
+        image_size: square input resolution in pixels. Paper: 224 (appendix B).
+        encoder: "vit" trains a ViT from scratch (the paper's encoder for non-RGB modalities);
+            "hf" loads a frozen pretrained vision model, e.g. the paper's DINO for RGB (section
+            3.2), from `pretrained_path`.
+        pretrained_path: local Hugging Face model directory (with config.json); needed by "hf".
+        layers: ViT layers. Paper: 6 (Table 5, sensory encoders).
+        heads: ViT attention heads (also the resampler's when they divide its width). Paper: 8
+            (Table 5).
+        width: ViT hidden size. Paper: 256 (Table 5).
+        mlp_ratio: ViT MLP hidden size / width. Paper: 4 (Table 5).
+        patch_size: ViT patch size; image_size must be a multiple. Paper: 16, i.e. 196 tokens at
+            224 px (Table 5, appendix B).
+        resampler_tokens: learned queries of the perceiver resampler, i.e. tokens per sensor.
+            Paper: 8 (Table 5, section 3.2).
+        resampler_layers: resampler attention-pooling + MLP layers. Paper: 1 (Table 5).
+        resampler_mlp_ratio: resampler MLP hidden size / width. Paper: 4 (Table 5).
     """
 
     name: str
@@ -26,89 +124,169 @@ class SensorConfig:
     image_size: int = 224
     encoder: str = "vit"
     pretrained_path: str | None = None
-    # ViT (Table 5: sensory encoders)
     layers: int = 6
     heads: int = 8
     width: int = 256
     mlp_ratio: float = 4.0
     patch_size: int = 16
-    # Perceiver resampler (Table 5)
     resampler_tokens: int = 8
     resampler_layers: int = 1
     resampler_mlp_ratio: float = 4.0
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            _fail("sensor config", "name", "a non-empty string (the dataset feature key)", self.name)
+        owner = f"sensor {self.name!r}"
         if self.encoder not in ENCODERS:
-            raise ValueError(f"sensor {self.name!r}: encoder must be one of {ENCODERS}, got {self.encoder!r}")
+            _fail(owner, "encoder", f"one of {ENCODERS}", self.encoder)
         if self.encoder == "hf" and not self.pretrained_path:
-            raise ValueError(f"sensor {self.name!r}: encoder 'hf' needs pretrained_path (a local model directory)")
+            _fail(owner, "pretrained_path", "a local model directory for encoder 'hf'", self.pretrained_path)
+        _positive_int(owner, self, "channels", "image_size", "layers", "heads", "width", "patch_size",
+                      "resampler_tokens", "resampler_layers")
+        _positive_float(owner, self, "mlp_ratio", "resampler_mlp_ratio")
         if self.encoder == "vit" and self.image_size % self.patch_size:
-            raise ValueError(
-                f"sensor {self.name!r}: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"
-            )
+            _fail(owner, "image_size", f"a multiple of patch_size {self.patch_size}", self.image_size)
         if self.width % self.heads:
-            raise ValueError(f"sensor {self.name!r}: width {self.width} must be divisible by heads {self.heads}")
+            _fail(owner, "width", f"divisible by heads {self.heads}", self.width)
 
 
 @dataclass
 class SpecialistConfig:
-    """The DiT specialist. Shapes of the data (action_dim, proprio_dim, sensors) come from the dataset."""
+    """The DiT specialist (section 3.2). Data shapes (action_dim, proprio_dim, sensors) come from the dataset.
+
+    Args:
+        action_dim: action size A; one action is one token (section 3.2: a 7-DoF action is a
+            "pixel with seven channels").
+        proprio_dim: size of the proprioceptive state.
+        chunk_size: predicted actions per step k_s. Paper: 8 ("Action Steps", Table 5; appendix A).
+        layers: DiT blocks. Paper: 6 (Table 5).
+        heads: DiT attention heads; width / heads must be even (RoPE). Paper: 8 (Table 5).
+        width: DiT hidden size. Paper: 256 (Table 5).
+        mlp_ratio: DiT MLP hidden size / width. Paper: 4 (Table 5).
+        dropout: dropout in the DiT attention and MLP. Not in the paper: 0.
+        sensors: one SensorConfig per image-like input, each with its own encoder + resampler.
+        use_proprio: condition on the proprio state (MLP + time embedding -> adaLN, section 3.2).
+        use_sensors: condition on the sensors' resampled tokens (cross-attention).
+        use_latents: condition on generalist latents, or the instruction's text embedding in a
+            specialist-only policy (cross-attention).
+        use_generalist_actions: condition on the generalist's discretised actions, concatenated
+            with the noisy actions (section 3.2).
+        latent_dim: width of the latent condition tokens (the generalist's hidden size, or the
+            text embedding's).
+        noise_scheduler_type: the diffusers noise scheduler for training and sampling: "DDIM"
+            (paper, appendix A), "DDPM", "DPMSolverMultistep", or any diffusers scheduler class
+            name of the DDPM family, with or without "Scheduler" (e.g. "UniPCMultistep").
+            `diffusion.make_scheduler` builds it from the fields below; checkpoints saved without
+            this field load as "DDIM".
+        num_train_timesteps: diffusion steps T in training. Paper: 100 (appendix A, section 3.3).
+        num_inference_steps: denoising steps at inference. Paper: 5 (appendix A).
+        beta_schedule: noise schedule, one of BETA_SCHEDULES. Not stated in the paper:
+            "squaredcos_cap_v2" (as Diffusion Policy).
+        prediction_type: what the denoiser predicts: "sample" (the paper's choice, appendix A),
+            "epsilon" (the paper's equation 2) or "v_prediction".
+        clip_sample: clip the predicted clean sample to [-1, 1] (actions are normalised to it)
+            in schedulers that take the option (DDIM, DDPM). Not in the paper: True.
+        proprio_drop_prob: chance to drop the proprio condition in training (classifier-free
+            guidance). Paper: 0.1 (appendix B).
+        latents_drop_prob: chance to drop the generalist latents in training. Paper: 0.1
+            (appendix B).
+        generalist_actions_drop_prob: chance to drop the discretised generalist actions in
+            training. Not in the paper: 0.1; it trains the branch the runtime falls back to when
+            the generalist's output is older than the shifted window.
+        guidance_scale: classifier-free guidance scale w_g (1 disables guidance). Paper: 3
+            (appendix A).
+        guided_conditions: the conditions replaced by their null in the unconditional branch,
+            entries of GUIDABLE. Paper: generalist latents and proprio (appendix A).
+        aggregation_m: temporal aggregation weights w_i = exp(-m i), w_0 for the oldest
+            prediction. Paper: 0.1 (appendix A).
+        lr: AdamW learning rate. Paper: 1e-4 (appendix B).
+        weight_decay: AdamW weight decay. Paper: 1e-3 (appendix B).
+        betas: AdamW betas. Not in the paper: (0.95, 0.999), as Diffusion Policy.
+    """
 
     action_dim: int = 7
     proprio_dim: int = 7
-    chunk_size: int = 8  # k_s, "Action Steps" in Table 5
-    # Diffusion transformer (Table 5)
+    chunk_size: int = 8
     layers: int = 6
     heads: int = 8
     width: int = 256
     mlp_ratio: float = 4.0
     dropout: float = 0.0
     sensors: list[SensorConfig] = field(default_factory=list)
-    # Conditioning sources; each can be switched off for ablations.
     use_proprio: bool = True
     use_sensors: bool = True
     use_latents: bool = True
     use_generalist_actions: bool = True
-    latent_dim: int = 384  # width of the condition tokens (generalist hidden size, or the text embedding)
-    # Diffusion (appendix A): DDIM, 100 train / 5 inference steps, predict the clean sample.
+    latent_dim: int = 384
+    noise_scheduler_type: str = "DDIM"
     num_train_timesteps: int = 100
     num_inference_steps: int = 5
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"
     clip_sample: bool = True
-    # Classifier-free guidance (appendix A/B): drop 0.1 on generalist latents and proprio, scale 3.
     proprio_drop_prob: float = 0.1
     latents_drop_prob: float = 0.1
-    # Not in the paper: dropping the discretized generalist actions trains the branch the runtime
-    # falls back to when its generalist output is older than the shifted window.
     generalist_actions_drop_prob: float = 0.1
     guidance_scale: float = 3.0
     guided_conditions: tuple[str, ...] = ("proprio", "latents")
-    # Temporal aggregation weights w_i = exp(-m i), w_0 for the oldest prediction (appendix A).
     aggregation_m: float = 0.1
+    lr: float = 1e-4
+    weight_decay: float = 1e-3
+    betas: tuple[float, float] = (0.95, 0.999)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.guided_conditions, list):  # as JSON stores it
+            self.guided_conditions = tuple(self.guided_conditions)
+        self.betas = tuple(self.betas)
+        self.validate()
 
     def validate(self) -> None:
-        for name in ("action_dim", "proprio_dim", "chunk_size", "layers", "heads", "width", "latent_dim"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"specialist config: {name} must be > 0, got {getattr(self, name)}")
+        owner = "specialist config"
+        _positive_int(owner, self, "action_dim", "proprio_dim", "chunk_size", "layers", "heads", "width",
+                      "latent_dim", "num_train_timesteps", "num_inference_steps")
+        _positive_float(owner, self, "mlp_ratio", "lr")
+        if isinstance(self.weight_decay, bool) or not isinstance(self.weight_decay, (int, float)) \
+                or not 0 <= self.weight_decay < float("inf"):
+            _fail(owner, "weight_decay", "a finite number >= 0", self.weight_decay)
+        if len(self.betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in self.betas):
+            _fail(owner, "betas", "two numbers in [0, 1)", self.betas)
+        _bool(owner, self, "use_proprio", "use_sensors", "use_latents", "use_generalist_actions", "clip_sample")
+        _probability(owner, self, "dropout", "proprio_drop_prob", "latents_drop_prob", "generalist_actions_drop_prob")
         if self.width % self.heads or (self.width // self.heads) % 2:
-            raise ValueError(
-                f"specialist config: width {self.width} / heads {self.heads} must give an even head size (RoPE)"
-            )
-        if self.prediction_type not in ("sample", "epsilon", "v_prediction"):
-            raise ValueError(f"specialist config: prediction_type {self.prediction_type!r} is not supported")
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError("specialist config: need 1 <= num_inference_steps <= num_train_timesteps")
-        for name in ("proprio_drop_prob", "latents_drop_prob", "generalist_actions_drop_prob"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"specialist config: {name} must be in [0, 1), got {getattr(self, name)}")
+            _fail(owner, "width", f"a multiple of heads {self.heads} with an even head size (RoPE)", self.width)
+        if not isinstance(self.noise_scheduler_type, str) or not self.noise_scheduler_type:
+            _fail(owner, "noise_scheduler_type", f"a diffusers scheduler name, e.g. one of {sorted(SCHEDULER_ALIASES)}",
+                  self.noise_scheduler_type)
+        if scheduler_class_name(self.noise_scheduler_type) not in _CHECKED_SCHEDULERS:
+            scheduler_class(self.noise_scheduler_type)  # raises, naming the field, if unusable
+        if self.num_inference_steps > self.num_train_timesteps:
+            _fail(owner, "num_inference_steps", f"<= num_train_timesteps ({self.num_train_timesteps})",
+                  self.num_inference_steps)
+        if self.beta_schedule not in BETA_SCHEDULES:
+            _fail(owner, "beta_schedule", f"one of {BETA_SCHEDULES}", self.beta_schedule)
+        if self.prediction_type not in PREDICTION_TYPES:
+            _fail(owner, "prediction_type", f"one of {PREDICTION_TYPES}", self.prediction_type)
+        g = self.guidance_scale
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g < 0:
+            _fail(owner, "guidance_scale", "a number >= 0 (1 = no guidance)", g)
+        if not isinstance(self.guided_conditions, tuple):
+            _fail(owner, "guided_conditions", f"a tuple of entries of {GUIDABLE}", self.guided_conditions)
         for c in self.guided_conditions:
             if c not in GUIDABLE:
-                raise ValueError(f"specialist config: guided_conditions entry {c!r} is not one of {GUIDABLE}")
+                _fail(owner, "guided_conditions", f"entries of {GUIDABLE} (bad entry {c!r})", self.guided_conditions)
+        m = self.aggregation_m
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or m < 0:
+            _fail(owner, "aggregation_m", "a number >= 0", m)
+        if not isinstance(self.sensors, list) or not all(isinstance(s, SensorConfig) for s in self.sensors):
+            _fail(owner, "sensors", "a list of SensorConfig", self.sensors)
         for s in self.sensors:
             s.validate()
-        if len({s.name for s in self.sensors}) != len(self.sensors):
-            raise ValueError("specialist config: sensor names must be unique")
+        names = [s.name for s in self.sensors]
+        if len(set(names)) != len(names):
+            _fail(owner, "sensors", "sensors with unique names", names)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -117,23 +295,21 @@ class SpecialistConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SpecialistConfig":
+        """The inverse of `to_dict`. Missing fields take their defaults (a config saved before
+        `noise_scheduler_type` existed loads as DDIM); unknown fields are an error naming them."""
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"specialist config: unknown fields {sorted(unknown)}")
+            raise ValueError(f"specialist config: unknown fields {sorted(unknown)}; known fields: {sorted(known)}")
         d = dict(d)
         sensor_fields = {f.name for f in fields(SensorConfig)}
         sensors = []
         for s in d.pop("sensors", []):
             bad = set(s) - sensor_fields
             if bad:
-                raise ValueError(f"sensor config: unknown fields {sorted(bad)}")
+                raise ValueError(f"sensor config: unknown fields {sorted(bad)}; known fields: {sorted(sensor_fields)}")
             sensors.append(SensorConfig(**s))
-        if "guided_conditions" in d:
-            d["guided_conditions"] = tuple(d["guided_conditions"])
-        cfg = cls(**d, sensors=sensors)
-        cfg.validate()
-        return cfg
+        return cls(**d, sensors=sensors)
 
 
 def paper(sensor_names: list[str] | None = None, **overrides: Any) -> SpecialistConfig:
@@ -156,9 +332,7 @@ def _build(base: dict[str, Any], overrides: dict[str, Any]) -> SpecialistConfig:
     unknown = set(overrides) - known
     if unknown:
         raise ValueError(f"specialist config: unknown fields {sorted(unknown)}; known: {sorted(known)}")
-    cfg = SpecialistConfig(**{**base, **overrides})
-    cfg.validate()
-    return cfg
+    return SpecialistConfig(**{**base, **overrides})
 
 
 PRESETS = {"paper": paper, "cpu": cpu}

@@ -1,25 +1,41 @@
-"""Diffusion training targets and DDIM sampling with classifier-free guidance.
+"""Diffusion training targets and sampling with classifier-free guidance.
 
-Uses diffusers' DDIMScheduler (100 training steps, 5 inference steps, squared-cosine schedule).
-The paper's appendix A predicts the clean sample rather than the noise; its equation 2 is
-written for noise prediction, and both are supported through `prediction_type`.
+The noise scheduler is a config field (`SpecialistConfig.noise_scheduler_type`, "DDIM" by
+default: the paper's 100 training / 5 inference steps, squared-cosine schedule); `make_scheduler`
+builds any diffusers scheduler of the DDPM family from the config, and `sample` takes whichever
+scheduler object it is given. The paper's appendix A predicts the clean sample rather than the
+noise; its equation 2 is written for noise prediction; both (and v-prediction) are supported
+through `prediction_type`.
+
+`sample(..., inference=...)` picks how a control step runs: "eager" is the plain module code of
+`modeling.py` and the scheduler's own `step`; "fast" is `specialist/inference.py` (same function,
+fewer ops; DDIM only) and raises when that does not cover the model or scheduler; "auto" (the
+default) is "fast" where covered, else "eager" with a one-time warning saying why.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import warnings
 
 import torch
-from diffusers import DDIMScheduler
+from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 
 from ..records import SpecialistCondition
-from .configuration import SpecialistConfig
-from . import fast as _fast
+from . import inference as _inference
+from .configuration import SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
+INFERENCE_MODES = ("auto", "fast", "eager")
 
-def make_scheduler(cfg: SpecialistConfig) -> DDIMScheduler:
-    return DDIMScheduler(
+
+def make_scheduler(cfg: SpecialistConfig) -> SchedulerMixin:
+    """The diffusers scheduler `cfg.noise_scheduler_type` names, built from the config's diffusion
+    fields; options the scheduler class does not take (e.g. DPM-Solver's missing clip_sample)
+    are left out. DDIM is exactly the paper's: 100 steps, squared cosine, no thresholding."""
+    cls = scheduler_class(cfg.noise_scheduler_type)
+    options = dict(
         num_train_timesteps=cfg.num_train_timesteps,
         beta_schedule=cfg.beta_schedule,
         prediction_type=cfg.prediction_type,
@@ -28,12 +44,35 @@ def make_scheduler(cfg: SpecialistConfig) -> DDIMScheduler:
         set_alpha_to_one=True,
         steps_offset=0,
     )
+    params = inspect.signature(cls.__init__).parameters
+    return cls(**{k: v for k, v in options.items() if k in params})
+
+
+def _alphas_cumprod(scheduler, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    ac = getattr(scheduler, "alphas_cumprod", None)
+    if ac is None:
+        raise ValueError(f"{type(scheduler).__name__} has no alphas_cumprod; training needs a DDPM-style scheduler")
+    return ac.to(device=like.device, dtype=like.dtype)[t].view(-1, *[1] * (like.ndim - 1))
+
+
+def add_noise(scheduler, actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """The forward process of section 3.3, a_t = sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps.
+
+    DDIM's and DDPM's `add_noise` compute exactly this and are used as they are; other schedulers'
+    `add_noise` either index their current inference schedule (DPM-Solver) or work in sigma space
+    (Euler), so the formula is applied to their `alphas_cumprod` (sampling then feeds the model
+    `scheduler.scale_model_input(x, t)`, which is this same variance-preserving sample).
+    """
+    if isinstance(scheduler, (DDIMScheduler, DDPMScheduler)):
+        return scheduler.add_noise(actions, noise, t)
+    a = _alphas_cumprod(scheduler, t, actions)
+    return a ** 0.5 * actions + (1 - a) ** 0.5 * noise
 
 
 def training_loss(
     model: SpecialistModel | torch.nn.Module,
     cfg: SpecialistConfig,
-    scheduler: DDIMScheduler,
+    scheduler: SchedulerMixin,
     actions: torch.Tensor,
     cond: SpecialistCondition,
     action_mask: torch.Tensor | None = None,
@@ -49,7 +88,7 @@ def training_loss(
     rand = lambda *shape: torch.rand(*shape, generator=generator, device=device)  # noqa: E731
     noise = torch.randn(actions.shape, generator=generator, device=device, dtype=actions.dtype)
     t = torch.randint(0, scheduler.config.num_train_timesteps, (B,), generator=generator, device=device)
-    noisy = scheduler.add_noise(actions, noise, t)
+    noisy = add_noise(scheduler, actions, noise, t)
     drop = {
         "proprio": rand(B) < cfg.proprio_drop_prob,
         "latents": rand(B) < cfg.latents_drop_prob,
@@ -60,8 +99,11 @@ def training_loss(
         target = actions
     elif cfg.prediction_type == "epsilon":
         target = noise
-    else:
+    elif isinstance(scheduler, (DDIMScheduler, DDPMScheduler)):
         target = scheduler.get_velocity(actions, noise, t)
+    else:
+        a = _alphas_cumprod(scheduler, t, actions)
+        target = a ** 0.5 * noise - (1 - a) ** 0.5 * actions
     err = (pred.float() - target.float()).pow(2).mean(-1)
     if action_mask is None:
         return err.mean()
@@ -79,78 +121,56 @@ def guided(cond_out: torch.Tensor, uncond_out: torch.Tensor, scale: float) -> to
     return uncond_out + scale * (cond_out - uncond_out)
 
 
-class DDIMSteps:
-    """`DDIMScheduler.step` for the deterministic (eta = 0) sampler, with the per-step
-    coefficients computed once per `set_timesteps` instead of once per call.
+# --- choosing the inference path --------------------------------------------------------------
+_warned: set[str] = set()  # reasons already reported by inference="auto"
 
-    The coefficients are the same 0-d tensors, combined by the same operations in the same order
-    as in diffusers' `DDIMScheduler.step`, so results are bitwise identical (checked by
-    tests/test_bench.py). Configurations it does not reproduce (dynamic thresholding, a scheduler
-    other than DDIMScheduler) fall back to `scheduler.step`.
+
+def use_fast_path(model: SpecialistModel, scheduler, inference: str) -> bool:
+    """Resolve `inference` for this model and scheduler (None: the model alone, for encoding).
+
+    "eager" -> False; "fast" -> True, or a ValueError naming what the fast path does not cover;
+    "auto" -> whether it is covered, warning once per reason when it is not.
     """
-
-    def __init__(self, scheduler: DDIMScheduler, num_inference_steps: int, device: torch.device | str | None = None):
-        scheduler.set_timesteps(num_inference_steps, device=device)
-        self.scheduler = scheduler
-        self.timesteps = scheduler.timesteps
-        c = scheduler.config
-        self.prediction_type = c.prediction_type
-        self.clip = float(c.clip_sample_range) if c.clip_sample else None
-        self.exact = (
-            type(scheduler) is DDIMScheduler
-            and not c.thresholding
-            and c.prediction_type in ("epsilon", "sample", "v_prediction")
+    if inference not in INFERENCE_MODES:
+        raise ValueError(f"inference must be one of {INFERENCE_MODES}, got {inference!r}")
+    if inference == "eager":
+        return False
+    reason = _inference.supports(model, scheduler)
+    if reason is None:
+        return True
+    if inference == "fast":
+        raise ValueError(
+            f"inference='fast': specialist/inference.py does not cover this: {reason}. "
+            "Use inference='eager' (the plain module code), or 'auto' to fall back to it with a warning."
         )
-        self.coefs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
-        self._n = len(self.timesteps)
-        if not self.exact:
-            return
-        ratio = c.num_train_timesteps // scheduler.num_inference_steps
-        for t in self.timesteps.tolist():
-            prev = t - ratio
-            a_t = scheduler.alphas_cumprod[t]
-            a_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
-            b_t = 1 - a_t
-            # eta = 0: std_dev_t = 0, so the direction coefficient is (1 - a_prev - 0) ** 0.5
-            self.coefs.append((a_t ** (0.5), b_t ** (0.5), a_prev ** (0.5), (1 - a_prev) ** (0.5)))
-
-    def __len__(self) -> int:
-        return self._n
-
-    def step(
-        self, i: int, model_output: torch.Tensor, sample: torch.Tensor, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """x_{t_i} -> x_{t_{i+1}} (the `prev_sample` of `scheduler.step(model_output, timesteps[i], sample)`)."""
-        if not self.exact:
-            return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator).prev_sample
-        sa, sb, sa_prev, dir_coef = self.coefs[i]
-        if self.prediction_type == "sample":
-            x0 = model_output
-            eps = (sample - sa * x0) / sb
-        elif self.prediction_type == "epsilon":
-            x0 = (sample - sb * model_output) / sa
-            eps = model_output
-        else:  # v_prediction
-            x0 = sa * sample - sb * model_output
-            eps = sa * model_output + sb * sample
-        if self.clip is not None:
-            x0 = x0.clamp(-self.clip, self.clip)
-        return sa_prev * x0 + dir_coef * eps
+    if reason not in _warned:
+        _warned.add(reason)
+        warnings.warn(
+            f"specialist sampling runs the plain module code (inference='eager'): the fast path of "
+            f"specialist/inference.py does not cover this: {reason}. Pass inference='eager' to choose it explicitly.",
+            stacklevel=2,
+        )
+    return False
 
 
+# --- sampling ---------------------------------------------------------------------------------
 def encode_for_sampling(
-    model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None = None
+    model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None = None, *, inference: str = "auto"
 ) -> tuple[EncodedCondition, bool]:
     """The per-control-step part of sampling: sensor encoders + resampler (run once, shared by
     both guidance branches) and the condition / cross-attention keys and values.
 
     Returns the encoded condition (2B rows with guidance: conditional first) and whether guidance
-    is used.
+    is used. `inference` as in `sample` (only the model is checked here).
     """
+    return _encode(model, cond, guidance_scale, use_fast_path(model, None, inference))
+
+
+def _encode(model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None, fast: bool):
     cfg = model.cfg
     scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
     B, device = cond.batch_size, cond.proprio.device
-    sensor_tokens = model.encode_sensors(cond.images)
+    sensor_tokens = _inference.encode_sensors(model, cond.images) if fast else model.encode_sensors(cond.images)
     use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
     if not use_cfg:
         return model.encode_condition(cond, sensor_tokens=sensor_tokens), use_cfg
@@ -176,7 +196,7 @@ def _stack_twice(cond: SpecialistCondition) -> SpecialistCondition:
 
 def denoise_loop(
     model: SpecialistModel,
-    scheduler: DDIMScheduler,
+    scheduler: SchedulerMixin,
     enc: EncodedCondition,
     x: torch.Tensor,
     *,
@@ -184,58 +204,72 @@ def denoise_loop(
     guidance_scale: float | None = None,
     num_inference_steps: int | None = None,
     generator: torch.Generator | None = None,
+    inference: str = "auto",
 ) -> torch.Tensor:
-    """The DDIM loop from the initial noise x (B, k_s, A) to the clean sample, given `enc`."""
+    """The denoising loop from the initial noise x (B, k_s, A) to the clean sample, given `enc`."""
+    fast = use_fast_path(model, scheduler, inference)
+    return _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_steps, generator, fast)
+
+
+def _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_steps, generator, fast: bool):
     cfg = model.cfg
     scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
     device = x.device
     steps = num_inference_steps or cfg.num_inference_steps
-    ddim = DDIMSteps(scheduler, steps, device=device)
     repeats = 2 if use_cfg else 1
-    if _fast.supports(model):
-        run = _fast.FastDenoiser(model, enc, ddim.timesteps, repeats)
-    else:
-        def run(i: int, x: torch.Tensor) -> torch.Tensor:
-            inp = torch.cat([x] * repeats) if repeats > 1 else x
-            return model.denoise(inp, ddim.timesteps[i].expand(inp.shape[0]).to(device), enc)
-
-    for i in range(len(ddim)):
-        out = run(i, x)
+    if fast:  # DDIM through specialist/inference.py
+        ddim = _inference.DDIMSteps(scheduler, steps, device=device)
+        run = _inference.FastDenoiser(model, enc, ddim.timesteps, repeats)
+        for i in range(len(ddim)):
+            out = run(i, x)
+            if use_cfg:
+                out = guided(*out.chunk(2), scale)
+            x = ddim.step(i, out, x, generator)
+        return x
+    # eager: the plain module code and the scheduler's own step, as in a diffusers pipeline
+    scheduler.set_timesteps(steps, device=device)
+    sigma0 = scheduler.init_noise_sigma
+    if not (isinstance(sigma0, (int, float)) and sigma0 == 1):
+        x = x * sigma0
+    for t in scheduler.timesteps:
+        inp = torch.cat([x] * repeats) if repeats > 1 else x
+        inp = scheduler.scale_model_input(inp, t)
+        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
         if use_cfg:
             out = guided(*out.chunk(2), scale)
-        x = ddim.step(i, out, x, generator)
+        x = scheduler.step(out, t, x, generator=generator).prev_sample
     return x
 
 
 @torch.no_grad()
 def sample(
     model: SpecialistModel,
-    scheduler: DDIMScheduler,
+    scheduler: SchedulerMixin,
     cond: SpecialistCondition,
+    generator: torch.Generator | None = None,
     *,
+    inference: str = "auto",
     guidance_scale: float | None = None,
     num_inference_steps: int | None = None,
-    generator: torch.Generator | None = None,
     noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Sample a normalised action chunk (B, k_s, A).
 
     The condition is encoded once (sensor tokens and the cross-attention keys/values are shared
-    by every denoising step); with guidance both branches run as one batch of 2B. The denoiser
-    runs through `specialist.fast.FastDenoiser` (same function, fewer ops) when the model
-    supports it, and the DDIM update through `DDIMSteps` (bitwise equal to `scheduler.step`).
+    by every denoising step); with guidance both branches run as one batch of 2B.
+    inference: "auto" (default) | "fast" | "eager", see the module doc and `use_fast_path`.
+    noise: the initial sample (default: drawn from `generator`); schedulers whose initial noise
+    is not unit-variance (Euler) scale it by their `init_noise_sigma`.
     """
     cfg = model.cfg
+    fast = use_fast_path(model, scheduler, inference)
     with torch.inference_mode():
-        enc, use_cfg = encode_for_sampling(model, cond, guidance_scale)
+        enc, use_cfg = _encode(model, cond, guidance_scale, fast)
         dtype = enc.cond_vec.dtype
         B, device = cond.batch_size, cond.proprio.device
         x = noise if noise is not None else torch.randn(
             B, cfg.chunk_size, cfg.action_dim, generator=generator, device=device, dtype=dtype
         )
-        x = denoise_loop(
-            model, scheduler, enc, x, use_cfg=use_cfg, guidance_scale=guidance_scale,
-            num_inference_steps=num_inference_steps, generator=generator,
-        )
+        x = _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_steps, generator, fast)
     # a normal tensor (not an inference tensor), so callers may modify it in place
     return x.clone()

@@ -1,21 +1,253 @@
-"""The DiT specialist (paper section 3.2): action tokens denoised by causal self-attention with
-RoPE, cross-attention over sensor and generalist tokens, and adaLN-Zero on proprio + time."""
+"""The DiT specialist (paper section 3.2, appendix B), in one file read top to bottom.
+
+1. Transformer layers: RoPE, causal self-attention, cross-attention with reusable keys/values,
+   MLP, the diffusion-time embedding.
+2. Sensor encoders: a ViT per image-like modality (or a frozen pretrained vision model), each
+   followed by a perceiver resampler that distils its patch tokens into a few learned queries.
+3. The DiT block (adaLN-Zero) and `SpecialistModel`: action tokens denoised by causal
+   self-attention, cross-attention over sensor and generalist tokens, and adaLN on proprio + time.
+
+This is the reference code, used for training and by `diffusion.sample(..., inference="eager")`.
+Inference optimisations live in `specialist/inference.py` only; they read these modules'
+parameters and compute the same functions.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..records import SpecialistCondition
-from .configuration import SpecialistConfig
-from .encoders import SensorEncoder
-from .layers import MLP, CrossAttention, SelfAttention, timestep_embedding
+from .configuration import SensorConfig, SpecialistConfig
 
 KV = tuple[torch.Tensor, torch.Tensor]
 
 
+# --- 1. transformer layers ---------------------------------------------------------------------
+class RotaryEmbedding(nn.Module):
+    """Rotary position embeddings over the action-token axis (rotate-half convention)."""
+
+    def __init__(self, head_dim: int, max_len: int = 512, base: float = 10000.0):
+        super().__init__()
+        inv_freq = 1.0 / (base ** (torch.arange(0, head_dim, 2).float() / head_dim))
+        t = torch.arange(max_len).float()
+        freqs = torch.outer(t, inv_freq)
+        emb = torch.cat([freqs, freqs], dim=-1)
+        self.register_buffer("cos", emb.cos(), persistent=False)
+        self.register_buffer("sin", emb.sin(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, heads, T, head_dim)."""
+        T = x.shape[-2]
+        cos, sin = self.cos[:T].to(x.dtype), self.sin[:T].to(x.dtype)
+        x1, x2 = x.chunk(2, dim=-1)
+        return x * cos + torch.cat([-x2, x1], dim=-1) * sin
+
+
+class SelfAttention(nn.Module):
+    """Causal multi-head self-attention with RoPE: action token i sees tokens <= i only."""
+
+    def __init__(self, width: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.rope = RotaryEmbedding(width // heads)
+        self.dropout = dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, W = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+        q, k = self.rope(q), self.rope(k)
+        y = F.scaled_dot_product_attention(
+            q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.proj(y.transpose(1, 2).reshape(B, T, W))
+
+
+class CrossAttention(nn.Module):
+    """Attention from action tokens to condition tokens with a key-padding mask.
+
+    The keys and values depend only on the condition, so `context_kv` is computed once per
+    control step and reused by every denoising step.
+    """
+
+    def __init__(self, width: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(width, width)
+        self.kv = nn.Linear(width, 2 * width)
+        self.proj = nn.Linear(width, width)
+        self.dropout = dropout
+
+    def context_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, L, W = context.shape
+        k, v = self.kv(context).view(B, L, 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(
+        self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], key_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """key_mask: (B, L) bool, True = attend. Must keep at least one key per row."""
+        B, T, W = x.shape
+        q = self.q(x).view(B, T, self.heads, W // self.heads).transpose(1, 2)
+        k, v = kv
+        if k.shape[0] != B:  # condition shared across a batch of noisy samples
+            k, v = k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        if mask is not None and mask.shape[0] != B:
+            mask = mask.expand(B, -1, -1, -1)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.proj(y.transpose(1, 2).reshape(B, T, W))
+
+
+class MLP(nn.Sequential):
+    """Linear, tanh-GELU, dropout, linear."""
+
+    def __init__(self, width: int, ratio: float, out: int | None = None, dropout: float = 0.0):
+        hidden = int(width * ratio)
+        super().__init__(
+            nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(hidden, out or width)
+        )
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding of (possibly fractional) diffusion time steps, shape (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = F.pad(emb, (0, 1))
+    return emb
+
+
+# --- 2. sensor encoders -----------------------------------------------------------------------
+# ImageNet statistics; a pretrained model brings its own through its image processor config.
+_MEAN = (0.485, 0.456, 0.406)
+_STD = (0.229, 0.224, 0.225)
+
+
+class ViTEncoder(nn.Module):
+    """Plain pre-norm ViT. The patchify layer takes any channel count (RGB, depth, tactile maps)."""
+
+    def __init__(self, cfg: SensorConfig):
+        super().__init__()
+        self.patch = nn.Conv2d(cfg.channels, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        n = (cfg.image_size // cfg.patch_size) ** 2
+        self.pos = nn.Parameter(torch.randn(1, n, cfg.width) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            cfg.width, cfg.heads, int(cfg.width * cfg.mlp_ratio), dropout=0.0,
+            activation="gelu", batch_first=True, norm_first=True,
+        )
+        self.blocks = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(cfg.width)
+        c = cfg.channels
+        mean = torch.tensor(_MEAN if c == 3 else (0.5,) * c).view(1, c, 1, 1)
+        std = torch.tensor(_STD if c == 3 else (0.5,) * c).view(1, c, 1, 1)
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+        self.out_dim = cfg.width
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, C, H, W) in [0, 1] -> tokens (B, N, width)."""
+        images = images.to(self.patch.weight.dtype)  # e.g. float images into a bf16 encoder
+        x = (images - self.mean) / self.std
+        x = self.patch(x).flatten(2).transpose(1, 2) + self.pos
+        return self.norm(self.blocks(x))
+
+
+class PretrainedEncoder(nn.Module):
+    """A frozen Hugging Face vision model (e.g. DINO / DINOv2 ViT) loaded from a local directory."""
+
+    def __init__(self, cfg: SensorConfig):
+        super().__init__()
+        from transformers import AutoConfig, AutoModel
+
+        path = Path(cfg.pretrained_path or "")
+        if not (path / "config.json").is_file():
+            raise FileNotFoundError(f"sensor {cfg.name!r}: pretrained_path {str(path)!r} has no config.json")
+        hf_cfg = AutoConfig.from_pretrained(path)
+        self.model = AutoModel.from_pretrained(path)
+        self.model.requires_grad_(False).eval()
+        hidden = getattr(hf_cfg, "hidden_size", None)
+        if hidden is None:
+            raise ValueError(f"sensor {cfg.name!r}: model at {path} has no hidden_size")
+        size = getattr(hf_cfg, "image_size", cfg.image_size)
+        self.image_size = size if isinstance(size, int) else size[0]
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.out_dim = hidden
+
+    def train(self, mode: bool = True) -> "PretrainedEncoder":
+        super().train(mode)
+        self.model.eval()  # frozen: no dropout, no running-stat updates
+        return self
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.shape[-1] != self.image_size:
+            images = F.interpolate(images, size=(self.image_size,) * 2, mode="bilinear", antialias=True)
+        return self.model(pixel_values=(images - self.mean) / self.std).last_hidden_state
+
+
+class PerceiverResampler(nn.Module):
+    """Learned queries attend to the encoder tokens (attention pooling) followed by an MLP."""
+
+    def __init__(self, in_dim: int, width: int, num_tokens: int, layers: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.inp = nn.Linear(in_dim, width) if in_dim != width else nn.Identity()
+        self.queries = nn.Parameter(torch.randn(1, num_tokens, width) * 0.02)
+        self.layers = nn.ModuleList(
+            nn.ModuleDict(
+                dict(
+                    norm_q=nn.LayerNorm(width), norm_kv=nn.LayerNorm(width),
+                    attn=nn.MultiheadAttention(width, heads, batch_first=True),
+                    norm_mlp=nn.LayerNorm(width), mlp=MLP(width, mlp_ratio),
+                )
+            )
+            for _ in range(layers)
+        )
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        kv = self.inp(tokens)
+        q = self.queries.expand(tokens.shape[0], -1, -1)
+        for layer in self.layers:
+            kvn = layer["norm_kv"](kv)
+            q = q + layer["attn"](layer["norm_q"](q), kvn, kvn, need_weights=False)[0]
+            q = q + layer["mlp"](layer["norm_mlp"](q))
+        return self.norm(q)
+
+
+class SensorEncoder(nn.Module):
+    """Encoder + resampler for one sensor: (B, C, H, W) -> (B, resampler_tokens, out_width)."""
+
+    def __init__(self, cfg: SensorConfig, out_width: int):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ViTEncoder(cfg) if cfg.encoder == "vit" else PretrainedEncoder(cfg)
+        self.resampler = PerceiverResampler(
+            self.encoder.out_dim, out_width, cfg.resampler_tokens, cfg.resampler_layers,
+            cfg.heads if out_width % cfg.heads == 0 else 1, cfg.resampler_mlp_ratio,
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.shape[1] != self.cfg.channels:
+            raise ValueError(
+                f"sensor {self.cfg.name!r}: expected {self.cfg.channels} channels, got shape {tuple(images.shape)}"
+            )
+        return self.resampler(self.encoder(images))
+
+
+# --- 3. the diffusion transformer ---------------------------------------------------------------
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return x * (1 + scale[:, None]) + shift[:, None]
 
@@ -63,8 +295,14 @@ class EncodedCondition:
         )
 
 
+def sensor_key(name: str) -> str:
+    """The key of a sensor in `SpecialistModel.sensors` (ModuleDict keys may not contain dots)."""
+    return name.replace(".", "__")
+
+
 class SpecialistModel(nn.Module):
-    """Predicts the clean action chunk from a noisy one, a diffusion time and a condition."""
+    """Denoises an action chunk: from a noisy chunk, a diffusion time and a condition it predicts
+    the clean chunk (or the noise / velocity, as `cfg.prediction_type` says)."""
 
     def __init__(self, cfg: SpecialistConfig):
         super().__init__()
@@ -80,7 +318,7 @@ class SpecialistModel(nn.Module):
         self.sensors = nn.ModuleDict()
         if cfg.use_sensors:
             for s in cfg.sensors:
-                self.sensors[_key(s.name)] = SensorEncoder(s, W)
+                self.sensors[sensor_key(s.name)] = SensorEncoder(s, W)
         if cfg.use_latents:
             self.latent_proj = nn.Linear(cfg.latent_dim, W)
         # An always-visible register token keeps cross-attention defined when every other key is masked.
@@ -111,7 +349,7 @@ class SpecialistModel(nn.Module):
         for s in self.cfg.sensors if self.cfg.use_sensors else []:
             if s.name not in images:
                 raise KeyError(f"condition is missing sensor {s.name!r}; it has {sorted(images)}")
-            tokens.append(self.sensors[_key(s.name)](images[s.name]))
+            tokens.append(self.sensors[sensor_key(s.name)](images[s.name]))
         return torch.cat(tokens, dim=1) if tokens else None
 
     def encode_condition(
@@ -199,15 +437,10 @@ class SpecialistModel(nn.Module):
         count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
         out: dict[str, int] = {}
         for s in self.cfg.sensors if self.cfg.use_sensors else []:
-            enc = self.sensors[_key(s.name)]
+            enc = self.sensors[sensor_key(s.name)]
             out[f"encoder[{s.name}]"] = count(enc.encoder)
             out[f"resampler[{s.name}]"] = count(enc.resampler)
         out["dit"] = count(self) - sum(out.values())
         out["total"] = count(self)
         out["trainable"] = sum(p.numel() for p in self.parameters() if p.requires_grad)
         return out
-
-
-def _key(name: str) -> str:
-    """ModuleDict keys may not contain dots."""
-    return name.replace(".", "__")

@@ -15,7 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..data.generalist_cache import GeneralistCache, GeneralistCacheWriter
-from ..data.lerobot_format import LeRobotDataset
+from ..data import LeRobotDataset
 from ..generalist.fingerprint import generalist_fingerprint
 
 __all__ = ["cache_generalist", "generalist_fingerprint"]

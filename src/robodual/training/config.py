@@ -1,61 +1,111 @@
-"""Training hyper-parameters (paper appendix B: AdamW lr 1e-4, weight decay 1e-3, cosine with 1000 warm-up steps)."""
+"""Training configuration: what every trainer shares (`TrainConfig`) and what each adds
+(`SpecialistTrainConfig`, `GeneralistTrainConfig`).
+
+Optimiser hyper-parameters have one default each, in the model's own config
+(`SpecialistConfig.lr`, `GeneralistConfig.lr`, ...: the paper's appendix B values); `lr` and
+`weight_decay` here override them for one run (None: the model's).
+"""
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
+
+
+def _check(ok: bool, name: str, expected: str, value: Any) -> None:
+    if not ok:
+        raise ValueError(f"train config: {name} must be {expected}, got {value!r}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass
 class TrainConfig:
+    """What every trainer shares.
+
+    Args:
+        dataset: the LeRobot v3.0 dataset directory to train on.
+        out: the run directory (train_config.json, checkpoints/, logs/, train_summary.json).
+        steps: optimiser steps in all (a resumed run may be extended by raising it).
+        batch_size: samples per step and process.
+        lr: AdamW learning rate for this run (None: the model config's default).
+        weight_decay: AdamW weight decay for this run (None: the model config's default).
+        warmup_steps: linear warm-up of the cosine schedule (paper: 1000), capped at a tenth of
+            the run for short runs.
+        grad_clip: gradient-norm clipping, applied after backward.
+        ema_decay: decay of the EMA weights that checkpoints save for evaluation (0: no EMA).
+        ema_power: EMA warm-up power (as in Diffusion Policy).
+        seed: seed of initial weights and of every random draw (a function of seed, rank, step).
+        save_every: steps between checkpoints.
+        keep_checkpoints: checkpoints kept (the oldest are removed).
+        log_every: steps between log lines.
+        random_shift: pixels of random-shift image augmentation (0: off); not in the paper.
+        cameras: the dataset cameras to use (None: all).
+        image_size: model input size (None: the preset's for paper, the dataset's otherwise).
+        logger: tensorboard, wandb or none.
+        device: auto, cpu or cuda.
+        mixed_precision: auto (bf16 on CUDA), bf16 or no.
+        threads: torch CPU threads (None: torch's default).
+        overrides: model config fields to override, e.g. {"guidance_scale": 1.0}.
+    """
+
     dataset: str
     out: str
-    preset: str = "cpu"
     steps: int = 10_000
     batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 1e-3
-    warmup_steps: int = 1000  # capped at a tenth of the run for short runs
+    lr: float | None = None
+    weight_decay: float | None = None
+    warmup_steps: int = 1000
     grad_clip: float = 1.0
-    ema_decay: float = 0.999  # not given by the paper; with warm-up as in Diffusion Policy
+    ema_decay: float = 0.999
     ema_power: float = 0.75
     seed: int = 0
     save_every: int = 1000
     keep_checkpoints: int = 2
     log_every: int = 25
-    random_shift: int = 4  # pixels of random-shift augmentation (0 = off); not in the paper
-    cameras: list[str] | None = None  # subset of the dataset's image features (default: all)
-    image_size: int | None = None  # sensor input size (default: the preset's for paper, the dataset's for cpu)
-    logger: str = "tensorboard"  # tensorboard | wandb | none
-    device: str = "auto"  # auto | cpu | cuda
-    mixed_precision: str = "auto"  # auto (bf16 on CUDA) | bf16 | no
-    overrides: dict = field(default_factory=dict)  # SpecialistConfig fields, e.g. {"guidance_scale": 1.0}
-    # generalist training (train_generalist); overrides then holds GeneralistConfig fields
-    backend: str = "tiny"  # tiny | hf
-    model_path: str | None = None  # hf backend: a local model directory
-    lora_rank: int | None = None  # hf backend: None = the config's default (the paper's 32)
-    chunk_size: int | None = None  # k_g; None = the GeneralistConfig default
-    # dual system (train_specialist with a generalist): its run/policy directory, an optional
-    # cache of its outputs on this dataset, and the largest latency offset tau (None: k_g; 0: off)
-    generalist: str | None = None
-    cache: str | None = None
-    latency_max: int | None = None
+    random_shift: int = 4
+    cameras: list[str] | None = None
+    image_size: int | None = None
+    logger: str = "tensorboard"
+    device: str = "auto"
+    mixed_precision: str = "auto"
+    threads: int | None = None
+    overrides: dict = field(default_factory=dict)
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"train config: {name} must be > 0, got {getattr(self, name)}")
-        if self.logger not in ("tensorboard", "wandb", "none"):
-            raise ValueError(f"train config: logger must be tensorboard, wandb or none, got {self.logger!r}")
-        if self.mixed_precision not in ("auto", "bf16", "no"):
-            raise ValueError(f"train config: mixed_precision must be auto, bf16 or no, got {self.mixed_precision!r}")
-        if self.cache and not self.generalist:
-            raise ValueError("train config: cache needs generalist (the run that made the cache)")
-        if self.latency_max is not None and self.latency_max < 0:
-            raise ValueError(f"train config: latency_max must be >= 0, got {self.latency_max}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"train config: device must be auto, cpu or cuda, got {self.device!r}")
+            v = getattr(self, name)
+            _check(_is_int(v) and v > 0, name, "an integer > 0", v)
+        for name in ("warmup_steps", "random_shift", "seed"):
+            v = getattr(self, name)
+            _check(_is_int(v) and v >= 0, name, "an integer >= 0", v)
+        _check(self.lr is None or (_is_num(self.lr) and self.lr > 0), "lr", "a finite number > 0", self.lr)
+        _check(self.weight_decay is None or (_is_num(self.weight_decay) and self.weight_decay >= 0),
+               "weight_decay", "a finite number >= 0", self.weight_decay)
+        _check(_is_num(self.grad_clip) and self.grad_clip > 0, "grad_clip", "a finite number > 0", self.grad_clip)
+        _check(_is_num(self.ema_decay) and 0 <= self.ema_decay < 1, "ema_decay", "a number in [0, 1)", self.ema_decay)
+        _check(_is_num(self.ema_power) and self.ema_power > 0, "ema_power", "a finite number > 0", self.ema_power)
+        _check(self.logger in ("tensorboard", "wandb", "none"), "logger", "tensorboard, wandb or none", self.logger)
+        _check(self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device)
+        _check(self.mixed_precision in ("auto", "bf16", "no"), "mixed_precision", "auto, bf16 or no",
+               self.mixed_precision)
+        _check(self.threads is None or (_is_int(self.threads) and self.threads > 0), "threads", "an integer > 0",
+               self.threads)
+        _check(self.image_size is None or (_is_int(self.image_size) and self.image_size > 0), "image_size",
+               "an integer > 0", self.image_size)
+        _check(isinstance(self.overrides, dict), "overrides", "a JSON object of model config fields", self.overrides)
+        if self.cameras is not None:
+            _check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras),
+                   "cameras", "a list of camera names", self.cameras)
 
     @property
     def effective_warmup(self) -> int:
@@ -66,6 +116,75 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: Path) -> "TrainConfig":
-        d = json.loads(Path(path).read_text())
+        try:
+            d = json.loads(Path(path).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"corrupt train config {path}: {e}") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"corrupt train config {path}: not a JSON object")
         known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known - set(LEGACY_KEYS.get(cls.__name__, ())))
+        if unknown:
+            raise ValueError(f"train config {path}: unknown fields {unknown} for {cls.__name__}")
         return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class SpecialistTrainConfig(TrainConfig):
+    """Training the DiT specialist (specialist-only, or conditioned on a generalist).
+
+    Args:
+        preset: the specialist's preset: "paper" (Table 5) or "cpu".
+        generalist: dual system: the trained generalist (run or policy directory) to condition on.
+        cache: the generalist's outputs on the dataset (robodual cache generalist); without it the
+            generalist runs on the fly (slow).
+        latency_max: latency-aware augmentation, the largest offset tau in ticks (None: k_g; 0: off).
+    """
+
+    preset: str = "cpu"
+    generalist: str | None = None
+    cache: str | None = None
+    latency_max: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check(self.preset in ("paper", "cpu"), "preset", "paper or cpu", self.preset)
+        if self.cache and not self.generalist:
+            raise ValueError("train config: cache needs generalist (the run that made the cache)")
+        _check(self.latency_max is None or (_is_int(self.latency_max) and self.latency_max >= 0), "latency_max",
+               "an integer >= 0", self.latency_max)
+
+
+@dataclass
+class GeneralistTrainConfig(TrainConfig):
+    """Training the VLA generalist (next-token loss on the action tokens).
+
+    Args:
+        backend: tiny (trained from scratch) or hf (a local Hugging Face VLM with LoRA).
+        model_path: hf backend: local directory of the base VLM.
+        lora_rank: hf backend: LoRA rank (None: the config's, the paper's 32; 0: frozen).
+        chunk_size: k_g, actions per generated chunk (None: the config's, 8).
+    """
+
+    batch_size: int = 32
+    ema_decay: float = 0.0
+    backend: str = "tiny"
+    model_path: str | None = None
+    lora_rank: int | None = None
+    chunk_size: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check(self.backend in ("tiny", "hf"), "backend", "tiny or hf", self.backend)
+        _check(self.chunk_size is None or (_is_int(self.chunk_size) and self.chunk_size > 0), "chunk_size",
+               "an integer > 0", self.chunk_size)
+        _check(self.lora_rank is None or (_is_int(self.lora_rank) and self.lora_rank >= 0), "lora_rank",
+               "an integer >= 0", self.lora_rank)
+
+
+#: Fields that train_config.json files written before the split may hold for the other trainer
+#: (they were one flat class); they are ignored on load.
+LEGACY_KEYS = {
+    "SpecialistTrainConfig": ("backend", "model_path", "lora_rank", "chunk_size"),
+    "GeneralistTrainConfig": ("preset", "generalist", "cache", "latency_max"),
+}

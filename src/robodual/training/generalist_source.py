@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..data import LeRobotDataset
 from ..data.generalist_cache import GeneralistCache
-from ..data.lerobot_format import LeRobotDataset
 from ..generalist.base import Generalist
-from ..policies.base import resolve_policy_dir
-from ..policies.generalist_policy import GeneralistPolicy
-from ..records import GeneralistOutput
 from ..generalist.fingerprint import generalist_fingerprint
+from ..policies.generalist_policy import GeneralistPolicy
+from ..policies.pretrained import resolve_policy_dir
+from ..records import GeneralistOutput
 
 
 class GeneralistSource:
@@ -25,7 +25,8 @@ class GeneralistSource:
     def __init__(self, run: str, ds: LeRobotDataset, device: torch.device, cache: str | None = None):
         self.path = resolve_policy_dir(run)
         self.fingerprint = generalist_fingerprint(self.path)
-        self.generalist: Generalist = GeneralistPolicy.from_pretrained(self.path, device=str(device)).generalist
+        self.policy = GeneralistPolicy.from_pretrained(self.path, device=str(device))
+        self.generalist: Generalist = self.policy.generalist
         self.generalist.eval().requires_grad_(False)
         self.device = device
         self.tasks = list(ds.tasks)
@@ -57,7 +58,7 @@ class GeneralistSource:
 
     @property
     def action_stats(self):
-        return self.generalist.stats[self.generalist.action_key]
+        return self.policy.action_stats
 
     def outputs(self, frames: np.ndarray, columns: dict[str, np.ndarray] | None = None) -> GeneralistOutput:
         """frames: global indices; columns: the dataset columns (images, task_index), needed on the fly."""

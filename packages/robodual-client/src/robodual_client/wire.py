@@ -1,17 +1,20 @@
-"""The wire format of the policy server: msgpack, with numpy arrays as typed raw bytes.
+"""The wire format of the robodual policy server: msgpack, with numpy arrays as typed raw bytes.
 
 Never pickle: a message is data only, so a malformed or hostile one can fail to decode but not
-run code. Only plain numeric dtypes travel (no object arrays). Depends on numpy and msgpack only.
+run code. Only plain numeric dtypes travel (no object arrays). Depends on numpy and msgpack only;
+the server (`robodual.server`) imports it from here.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
 import numpy as np
 
 PROTOCOL_VERSION = 1
+MAX_NDIM = 32
 _ND = "__ndarray__"
 _DTYPES = {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "uint64",
            "float16", "float32", "float64"}
@@ -35,14 +38,17 @@ def _default(obj: Any):
 def _hook(d: dict):
     if d.get(_ND) is not True:
         return d
-    try:
-        dtype, shape, data = d["dtype"], tuple(int(s) for s in d["shape"]), d["data"]
-    except (KeyError, TypeError, ValueError) as e:
-        raise WireError(f"malformed array: {e}") from None
-    if dtype not in _DTYPES or not isinstance(data, bytes):
+    dtype, shape, data = d.get("dtype"), d.get("shape"), d.get("data")
+    if not isinstance(dtype, str) or dtype not in _DTYPES:
         raise WireError(f"malformed array: dtype {dtype!r} is not allowed")
-    if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize != len(data):
-        raise WireError(f"malformed array: {len(data)} bytes do not hold a {dtype} array of shape {shape}")
+    if not isinstance(data, bytes):
+        raise WireError("malformed array: 'data' must be bytes")
+    if (not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM
+            or not all(type(s) is int and s >= 0 for s in shape)):
+        raise WireError(f"malformed array: shape must be a list of at most {MAX_NDIM} non-negative ints")
+    # Python ints: a product of huge dimensions cannot wrap around as int64 would.
+    if math.prod(shape) * np.dtype(dtype).itemsize != len(data):
+        raise WireError(f"malformed array: {len(data)} bytes do not hold a {dtype} array of shape {tuple(shape)}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 

@@ -1,0 +1,118 @@
+"""What `robodual eval` runs: one documented, self-validating config, and the function that runs it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .rollout import DEFAULT_EVAL_SEED_START
+
+
+@dataclass
+class EvalConfig:
+    """Roll a policy out in simulation on seeds collection never used.
+
+    Args:
+        policy: a training run or policy directory.
+        tasks: comma list of task names (with or without -v3), or mt10 / mt50.
+        out: directory for eval_info.json and the videos.
+        env: the simulator (metaworld, aloha).
+        episodes: episodes per task.
+        seeds: "A-B" or "A,B,C" (default: the seeds from 100000 on, which collection never uses).
+        instructions: JSON file {task: [instruction, ...]} (default: each task's training instruction).
+        max_steps: steps per episode (default: the env's).
+        videos: episodes per task to record.
+        guidance_scale: override the policy's classifier-free guidance scale.
+        replan_every: generalist-only: actions executed of each chunk (1 = re-plan every step).
+        runtime: dual policies: "simulated" (default: the generalist asynchronous on simulated time,
+            its outputs arriving after their measured latency) or "sync" (the paper's blocking loop).
+        control_hz: dual policies: control rate of simulated time.
+        generalist_latency: dual, simulated: a fixed generalist latency in seconds instead of the
+            measured one (e.g. a 7B VLA's).
+        staleness_limit: dual: ticks after which a stale generalist makes the robot hold (default 4 k_g).
+        generalist_every: dual, sync: ticks between generalist calls.
+        device: torch device of the policy.
+        threads: torch CPU threads.
+    """
+
+    policy: str
+    tasks: str
+    out: str
+    env: str = "metaworld"
+    episodes: int = 10
+    seeds: str | None = None
+    instructions: str | None = None
+    max_steps: int | None = None
+    videos: int = 1
+    guidance_scale: float | None = None
+    replan_every: int | None = None
+    runtime: str | None = None
+    control_hz: float = 20.0
+    generalist_latency: float | None = None
+    staleness_limit: int | None = None
+    generalist_every: int | None = None
+    device: str = "cpu"
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, name: str, expected: str) -> None:
+            if not ok:
+                raise ValueError(f"eval config: {name} must be {expected}, got {getattr(self, name)!r}")
+
+        need(self.episodes > 0, "episodes", "> 0")
+        need(self.videos >= 0, "videos", ">= 0")
+        need(self.max_steps is None or self.max_steps > 0, "max_steps", "> 0")
+        need(self.guidance_scale is None or (math.isfinite(self.guidance_scale) and self.guidance_scale >= 0),
+             "guidance_scale", "a finite number >= 0")
+        need(self.runtime in (None, "simulated", "sync"), "runtime",
+             "'simulated' or 'sync' ('process' is for robots: robodual serve, and bench dual)")
+        need(math.isfinite(self.control_hz) and self.control_hz > 0, "control_hz", "> 0")
+        need(self.generalist_latency is None or self.generalist_latency >= 0, "generalist_latency", ">= 0 seconds")
+        need(self.staleness_limit is None or self.staleness_limit > 0, "staleness_limit", "> 0 ticks")
+        need(self.generalist_every is None or self.generalist_every > 0, "generalist_every", "> 0 ticks")
+        need(self.threads is None or self.threads > 0, "threads", "> 0")
+
+    @property
+    def dual_flags(self) -> dict:
+        return {"runtime": self.runtime, "generalist_latency": self.generalist_latency,
+                "staleness_limit": self.staleness_limit, "generalist_every": self.generalist_every}
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    """Load the policy, wrap a dual one in its runtime, evaluate; returns eval_info."""
+    from ..envs import resolve_tasks
+    from ..policies import from_pretrained
+    from .rollout import evaluate, load_instructions, parse_seeds
+
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    tasks = resolve_tasks(cfg.env, cfg.tasks)
+    policy = from_pretrained(cfg.policy, device=cfg.device)
+    if cfg.guidance_scale is not None:
+        policy.set_guidance_scale(cfg.guidance_scale)
+    if cfg.replan_every is not None:
+        if policy.kind != "generalist":
+            raise ValueError("--replan-every applies to generalist-only policies")
+        policy.replan_every = cfg.replan_every
+    set_dual = [k for k, v in cfg.dual_flags.items() if v is not None]
+    if policy.kind != "dual":
+        if set_dual:
+            raise ValueError(f"--{', --'.join(k.replace('_', '-') for k in set_dual)}: only for dual policies")
+    else:
+        from ..runtime import RuntimePolicy, make_runtime
+
+        mode = cfg.runtime or "simulated"
+        policy = RuntimePolicy(policy, make_runtime(
+            policy, mode, control_hz=cfg.control_hz, staleness_limit=cfg.staleness_limit,
+            generalist_every=cfg.generalist_every, generalist_latency_s=cfg.generalist_latency,
+        ), mode)
+    return evaluate(
+        policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
+        seeds=parse_seeds(cfg.seeds, cfg.episodes), instructions=load_instructions(cfg.instructions, tasks),
+        max_steps=cfg.max_steps, videos=cfg.videos,
+    )
+
+
+__all__ = ["DEFAULT_EVAL_SEED_START", "EvalConfig", "run_eval"]
