@@ -80,11 +80,12 @@ def test_bench_options():
 
 # --- DDIM step helper: bitwise equal to diffusers ------------------------------------------------
 @pytest.mark.parametrize(
-    "prediction_type,clip,steps,dtype",
-    list(itertools.product(["sample", "epsilon", "v_prediction"], [True, False], [1, 5, 7], [torch.float32, torch.bfloat16])),
+    "prediction_type,clip,steps,dtype,spacing",
+    list(itertools.product(["sample", "epsilon", "v_prediction"], [True, False], [1, 5, 7], [torch.float32, torch.bfloat16],
+                           ["trailing", "leading", "linspace"])),
 )
-def test_ddim_steps_equal_ddim_scheduler(prediction_type, clip, steps, dtype):
-    cfg = small_cfg(prediction_type=prediction_type, clip_sample=clip)
+def test_ddim_steps_equal_ddim_scheduler(prediction_type, clip, steps, dtype, spacing):
+    cfg = small_cfg(prediction_type=prediction_type, clip_sample=clip, timestep_spacing=spacing)
     sched, ref_sched = make_scheduler(cfg), make_scheduler(cfg)
     ddim = DDIMSteps(sched, steps)
     ref_sched.set_timesteps(steps)
@@ -97,6 +98,27 @@ def test_ddim_steps_equal_ddim_scheduler(prediction_type, clip, steps, dtype):
         x = ddim.step(i, out, x)
         y = ref_sched.step(out, t, y).prev_sample
         assert x.dtype == y.dtype and torch.equal(x, y), (i, (x - y).abs().max())
+
+
+@pytest.mark.parametrize("spacing,timesteps", [("trailing", [99, 79, 59, 39, 19]), ("leading", [80, 60, 40, 20, 0])])
+def test_ddim_steps_last_step_lands_on_final_alpha_as_diffusers(spacing, timesteps):
+    """The last step's previous time step is negative (19 - 20 = -1, 0 - 20 = -20): both diffusers
+    and DDIMSteps then use final_alpha_cumprod (1), so a clean-sample output is returned as is."""
+    sched = make_scheduler(small_cfg(timestep_spacing=spacing))
+    ddim = DDIMSteps(sched, 5)
+    assert ddim.timesteps.tolist() == timesteps
+    assert sched.final_alpha_cumprod.item() == 1.0
+    sa, sb, sa_prev, dir_coef = ddim.coefs[-1]
+    assert sa_prev.item() == 1.0 and dir_coef.item() == 0.0
+    a_t = sched.alphas_cumprod[timesteps[-1]]
+    assert torch.equal(sa, a_t ** 0.5) and torch.equal(sb, (1 - a_t) ** 0.5)
+    for i, t in enumerate(timesteps[:-1]):  # the other steps go to t - 20, the next entry
+        assert torch.equal(ddim.coefs[i][2], sched.alphas_cumprod[timesteps[i + 1]] ** 0.5), (i, t)
+    x0, x = torch.rand(2, 6, 3) * 2 - 1, torch.randn(2, 6, 3)
+    ref = DDIMScheduler.from_config(sched.config)
+    ref.set_timesteps(5)
+    assert torch.equal(ddim.step(4, x0, x), x0)
+    assert torch.equal(ddim.step(4, x0, x), ref.step(x0, ref.timesteps[4], x).prev_sample)
 
 
 def test_ddim_steps_fall_back_for_thresholding():
@@ -137,11 +159,13 @@ def test_fast_denoiser_matches_model_denoise(kw, generalist, repeats):
             torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4 * ref.abs().max().item())
 
 
-def test_fast_sampling_matches_reference_and_returns_a_normal_tensor():
-    cfg = small_cfg()
+@pytest.mark.parametrize("spacing", ["trailing", "leading"])
+def test_fast_sampling_matches_reference_and_returns_a_normal_tensor(spacing):
+    cfg = small_cfg(timestep_spacing=spacing)
     model = SpecialistModel(cfg).eval()
     randomize(model, scale=0.1)
     sched = make_scheduler(cfg)
+    assert sched.config.timestep_spacing == spacing
     cond, noise = make_cond(generalist=True), torch.randn(2, 6, 3)
     a = sample(model, sched, cond, noise=noise, inference="fast")
     b = sample(model, sched, cond, noise=noise, inference="eager")

@@ -13,7 +13,7 @@ from helpers import CAM
 
 from robodual.data.sampler import ChunkSampler
 from robodual.policies.base import from_pretrained
-from robodual.policies.conditioning import latency_offsets, shifted_window
+from robodual.policies.conditioning import latency_pairs, shifted_window
 from robodual.policies.dual_policy import DualPolicy
 from robodual.runtime import StaleGeneralistError, make_runtime
 from robodual.training.config import SpecialistTrainConfig
@@ -35,11 +35,11 @@ def test_latency_offset_pairs_the_right_generalist_actions_with_the_target():
             "action": acts, "episode_index": np.repeat([0, 1], length), "task_index": np.zeros(2 * length)}
     sampler = ChunkSampler(cols, image_keys=[CAM], chunk_size=k_s)
     rng = np.random.default_rng(0)
-    t = np.arange(2 * length)
+    s = np.arange(2 * length)
     for _ in range(20):
-        tau = latency_offsets(t, sampler.episode_end, k_g, rng)
-        assert tau.min() >= 0 and tau.max() <= k_g
-        assert np.all(t + tau < sampler.episode_end[t])  # never leaves the episode
+        t, tau = latency_pairs(s, sampler.episode_start, k_g, rng)
+        assert tau.min() >= 0 and tau.max() <= k_g and np.array_equal(t + tau, s)
+        assert np.all(t >= sampler.episode_start[s]) and np.all(t + tau < sampler.episode_end[t])  # one episode
         end = sampler.episode_end[t]
         gen = np.stack([acts[np.minimum(ti + np.arange(k_g), e - 1)] for ti, e in zip(t, end)])
         window, mask = shifted_window(torch.from_numpy(gen), torch.from_numpy(tau), k_s)
@@ -48,8 +48,27 @@ def test_latency_offset_pairs_the_right_generalist_actions_with_the_target():
         np.testing.assert_array_equal(window.numpy()[both], target["actions"][both])
         # the consumed part is exactly tau steps: k_g - tau generalist actions remain
         np.testing.assert_array_equal(mask.numpy().sum(1), np.clip(k_g - tau, 0, k_s))
-    tau_seen = np.concatenate([latency_offsets(t, sampler.episode_end, k_g, rng) for _ in range(50)])
+    tau_seen = np.concatenate([latency_pairs(s, sampler.episode_start, k_g, rng)[1] for _ in range(50)])
     assert set(tau_seen) == set(range(k_g + 1))  # tau in [0, k_g], both ends included
+
+
+def test_latency_pairs_train_every_frame_equally_and_tau_is_independent_of_position():
+    """The specialist's frame is drawn uniformly; tau does not depend on where in the episode it is
+    (except the clip at an episode's first k_g frames, which cannot reach back further)."""
+    length, k_g, n = 30, 8, 300_000
+    episode_start = np.repeat([0, length], length)
+    rng = np.random.default_rng(0)
+    s = rng.integers(0, 2 * length, size=n)  # what train_specialist draws
+    t, tau = latency_pairs(s, episode_start, k_g, rng)
+    hist = np.bincount(s, minlength=2 * length) / (n / (2 * length))
+    assert np.abs(hist - 1).max() < 0.05  # every frame within 5% of uniform (first and last alike)
+    pos = s - episode_start[s]
+    late = pos >= k_g  # frames that tau can reach back from in full
+    for p in range(k_g, length):  # tau's distribution is the same at every such position ...
+        counts = np.bincount(tau[pos == p], minlength=k_g + 1) / max(1, (pos == p).sum())
+        assert np.abs(counts - 1 / (k_g + 1)).max() < 0.03, p
+    assert abs(np.corrcoef(pos[late], tau[late])[0, 1]) < 0.01  # ... and uncorrelated with it
+    assert np.all(tau[~late] <= pos[~late])  # near the start it is clipped, never past the episode
 
 
 def test_batched_window_matches_the_scalar_one():
@@ -154,3 +173,46 @@ def test_each_condition_can_be_switched_off(dual, tmp_path, switch):
         assert not any("latent" in n for n in names)
     p.reset()
     assert np.isfinite(p.select_action(obs(0), "push the block")).all()
+
+
+# --- what the checkpoint trained on sets what the runtime accepts, and runtime edge cases ---------
+def test_the_staleness_limit_defaults_to_what_training_covered(dual):
+    p = from_pretrained(dual["dual"])
+    trained = p.specialist.config.latency_max
+    assert trained == p.k_g  # the default latency_max
+    assert make_runtime(p, "sync").staleness_limit == trained
+    with pytest.warns(UserWarning, match="beyond what the specialist was trained on"):
+        make_runtime(p, "sync", staleness_limit=trained + 1)
+
+
+def test_switching_the_instruction_drops_old_outputs_and_aggregation(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.12, staleness_limit=100)
+    for i in range(4):
+        rt.step(obs(i), "push the block")
+    assert not rt.channel.idle  # a call for the old instruction is in flight
+    in_flight_tick = rt.channel._pending[1].output.tick
+    rt.step(obs(4), "open the drawer")
+    # the switch: the old output is gone (the new task waits for its own first plan, as an episode
+    # start does), and aggregation started afresh at the new task's first tick
+    assert in_flight_tick < 4 and rt.records[-1].generalist_tick == 4 and rt.records[-1].age == 0
+    assert len(p.specialist.aggregator._chunks) == 1
+    for i in range(5, 12):
+        rt.step(obs(i), "open the drawer")
+        assert rt.latest.output.tick >= 4  # nothing computed for the old task conditions the new one
+
+
+def test_after_a_stale_hold_aggregation_restarts_in_step_with_the_ticks(dual):
+    p = from_pretrained(dual["dual"])
+    rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.4, staleness_limit=3)
+    for i in range(4):
+        rt.step(obs(i), "push the block")
+    held = 0
+    for i in range(4, 10):
+        try:
+            rt.step(obs(i), "push the block")
+        except StaleGeneralistError:
+            held += 1
+            # nothing the specialist predicted before the hold may be executed after it
+            assert not p.specialist.aggregator._chunks and p.specialist.aggregator.step == 0
+    assert held > 0

@@ -11,7 +11,7 @@ from robodual.records import SpecialistCondition
 from robodual.specialist.aggregation import TemporalAggregator
 from robodual.specialist.configuration import SpecialistConfig, SensorConfig, cpu, paper, preset
 from robodual.specialist import diffusion
-from robodual.specialist.diffusion import guided, make_scheduler, sample, training_loss
+from robodual.specialist.diffusion import condition_drops, guidance_drop, guided, make_scheduler, sample, training_loss
 from robodual.specialist.modeling import SpecialistModel
 
 
@@ -49,7 +49,10 @@ def test_paper_preset_matches_table5_and_parameter_count():
     assert (s.layers, s.heads, s.width, s.mlp_ratio, s.patch_size, s.image_size) == (6, 8, 256, 4.0, 16, 224)
     assert (s.resampler_layers, s.resampler_tokens, s.resampler_mlp_ratio) == (1, 8, 4.0)
     assert (cfg.num_train_timesteps, cfg.num_inference_steps, cfg.prediction_type) == (100, 5, "sample")
-    assert (cfg.proprio_drop_prob, cfg.latents_drop_prob, cfg.guidance_scale, cfg.aggregation_m) == (0.1, 0.1, 3.0, 0.1)
+    assert (cfg.uncond_prob, cfg.guidance_scale, cfg.aggregation_m) == (0.1, 3.0, 0.1)  # appendix A/B
+    assert cfg.guided_conditions == ("proprio", "latents")
+    assert (cfg.uncond_stale_prob, cfg.proprio_drop_prob, cfg.latents_drop_prob, cfg.generalist_actions_drop_prob) \
+        == (0.5, 0.0, 0.0, 0.1)
     parts = SpecialistModel(cfg).parameter_breakdown()
     # The paper states 16.2M for DiT + one ViT encoder + one resampler.
     assert 15.5e6 < parts["total"] < 16.9e6, parts
@@ -130,9 +133,10 @@ def test_sampling_with_guidance_scale_one_equals_conditional_only():
     assert g3.abs().max() <= 1.0 + 1e-6  # clip_sample keeps normalised actions in range
 
 
-def test_scheduler_round_trip_and_exact_predictor():
+@pytest.mark.parametrize("spacing", ["trailing", "leading"])
+def test_scheduler_round_trip_and_exact_predictor(spacing):
     """With a perfect clean-sample predictor, 5 DDIM steps recover the sample from pure noise."""
-    cfg = tiny_cfg()
+    cfg = tiny_cfg(timestep_spacing=spacing)
     sched = make_scheduler(cfg)
     assert sched.config.num_train_timesteps == 100 and sched.config.prediction_type == "sample"
     x0 = torch.rand(4, 6, 3) * 2 - 1
@@ -278,14 +282,16 @@ def test_unknown_noise_scheduler_type_is_a_config_error():
 def test_old_config_without_scheduler_type_loads_as_ddim():
     d = cpu(["observation.images.a"]).to_dict()
     assert d["noise_scheduler_type"] == "DDIM"
-    del d["noise_scheduler_type"]  # a checkpoint saved before the field existed
+    del d["noise_scheduler_type"], d["timestep_spacing"]  # a checkpoint saved before the fields existed
     cfg = SpecialistConfig.from_dict(d)
-    assert cfg.noise_scheduler_type == "DDIM" and cfg == cpu(["observation.images.a"])
+    assert cfg.noise_scheduler_type == "DDIM" and cfg == cpu(["observation.images.a"], timestep_spacing="leading")
     sched = make_scheduler(cfg)
     # exactly the scheduler built before the seam existed (timestep spacing included)
     before = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
                            clip_sample=True, clip_sample_range=1.0, set_alpha_to_one=True, steps_offset=0)
-    assert type(sched) is DDIMScheduler and dict(sched.config) == dict(before.config)
+    values = lambda c: {k: v for k, v in c.items() if k != "_use_default_values"}  # noqa: E731 (which were passed)
+    assert type(sched) is DDIMScheduler and values(sched.config) == values(before.config)
+    assert sched.config.timestep_spacing == "leading"
     sched.set_timesteps(5)
     before.set_timesteps(5)
     assert torch.equal(sched.timesteps, before.timesteps)
@@ -302,6 +308,9 @@ def test_old_config_without_scheduler_type_loads_as_ddim():
     [(dict(layers=0), "layers"), (dict(chunk_size=2.5), "chunk_size"), (dict(heads=3), "width"),
      (dict(num_inference_steps=101), "num_inference_steps"), (dict(prediction_type="x0"), "prediction_type"),
      (dict(proprio_drop_prob=1.5), "proprio_drop_prob"), (dict(dropout=-0.1), "dropout"),
+     (dict(uncond_prob=1.0), "uncond_prob"), (dict(uncond_prob="0.1"), "uncond_prob"),
+     (dict(uncond_stale_prob=1.5), "uncond_stale_prob"), (dict(uncond_stale_prob=-0.1), "uncond_stale_prob"),
+     (dict(timestep_spacing="uniform"), "timestep_spacing"),
      (dict(guidance_scale=-1.0), "guidance_scale"), (dict(beta_schedule="cosine"), "beta_schedule"),
      (dict(use_proprio="yes"), "use_proprio"), (dict(aggregation_m=-0.1), "aggregation_m"),
      (dict(guided_conditions=("proprio", "colour")), "guided_conditions"), (dict(mlp_ratio=0), "mlp_ratio"),
@@ -337,3 +346,140 @@ def test_configs_validate_on_construction_and_document_every_field():
         args = cls.__doc__.split("Args:")[1]
         for f in dataclasses.fields(cls):
             assert f"\n        {f.name}: " in args, (cls.__name__, f.name)
+
+
+# --- classifier-free guidance: training drops the branches sampling uses ------------------------
+def _drop_fractions(drop: dict[str, torch.Tensor], guided_conditions) -> dict[str, float]:
+    guided_all = torch.stack([drop[c] for c in guided_conditions]).all(0)
+    none = ~torch.stack(list(drop.values())).any(0)
+    return {
+        "uncond": guided_all.float().mean().item(),  # the unconditional branch (generalist actions either way)
+        "null": (guided_all & drop["generalist_actions"]).float().mean().item(),  # ... of a stale tick
+        "cond": none.float().mean().item(),  # the plain conditional branch
+        "stale_cond": (~torch.stack([drop[c] for c in guided_conditions]).any(0)
+                       & drop["generalist_actions"]).float().mean().item(),
+    }
+
+
+def _expected_fractions(u, s, pp, pl, g) -> dict[str, float]:
+    """Exact rates of condition_drops' scheme: uncond u, stale share s, independent pp, pl, g."""
+    joint = pp * pl  # both guided conditions dropped by the independent draws alone
+    return {
+        "uncond": u + (1 - u) * joint,
+        "null": u * (s + (1 - s) * g) + (1 - u) * joint * g,
+        "cond": (1 - u) * (1 - pp) * (1 - pl) * (1 - g),
+        "stale_cond": (1 - u) * (1 - pp) * (1 - pl) * g,
+    }
+
+
+@pytest.mark.parametrize(
+    "kw,expected",
+    [
+        # the defaults: u 0.1, s 0.5, independent proprio 0, latents 0, generalist actions 0.1
+        ({}, {"uncond": 0.1, "null": 0.055, "cond": 0.81, "stale_cond": 0.09}),
+        # a config saved under the old scheme keeps its independent 0.1 drops, in addition
+        (dict(proprio_drop_prob=0.1, latents_drop_prob=0.1),
+         {"uncond": 0.109, "null": 0.0559, "cond": 0.6561, "stale_cond": 0.0729}),
+    ],
+)
+def test_condition_drops_train_both_unconditional_branches(kw, expected):
+    cfg = tiny_cfg(**kw)
+    assert _expected_fractions(cfg.uncond_prob, cfg.uncond_stale_prob, cfg.proprio_drop_prob, cfg.latents_drop_prob,
+                               cfg.generalist_actions_drop_prob) == pytest.approx(expected, abs=1e-12)
+    B = 20_000
+    drop = condition_drops(cfg, B, torch.Generator().manual_seed(0), "cpu")
+    assert set(drop) == {"proprio", "latents", "generalist_actions"}
+    assert all(v.shape == (B,) and v.dtype == torch.bool for v in drop.values())
+    got = _drop_fractions(drop, cfg.guided_conditions)
+    for k in expected:
+        assert abs(got[k] - expected[k]) < 0.01, (k, got[k], expected[k])
+    # the unconditional rows are exactly the branch sampling evaluates
+    ref = guidance_drop(cfg, 1, "cpu")
+    assert set(ref) == set(cfg.guided_conditions)
+    # deterministic given the generator
+    again = condition_drops(cfg, B, torch.Generator().manual_seed(0), "cpu")
+    assert all(torch.equal(drop[c], again[c]) for c in drop)
+
+
+def test_condition_drops_follow_guided_conditions_and_probabilities():
+    B, g = 20_000, lambda: torch.Generator().manual_seed(1)  # noqa: E731
+    cfg = tiny_cfg(guided_conditions=("latents",), uncond_prob=0.3, uncond_stale_prob=1.0,
+                   generalist_actions_drop_prob=0.0)
+    drop = condition_drops(cfg, B, g())
+    assert not drop["proprio"].any()  # not guided, no independent drop
+    assert torch.equal(drop["generalist_actions"], drop["latents"])  # every unconditional sample is stale
+    assert abs(drop["latents"].float().mean().item() - 0.3) < 0.01
+    off = condition_drops(tiny_cfg(uncond_prob=0.0, generalist_actions_drop_prob=0.0), B, g())
+    assert not any(v.any() for v in off.values())
+    every = condition_drops(tiny_cfg(guided_conditions=("proprio", "latents", "generalist_actions"),
+                                     uncond_stale_prob=0.0, generalist_actions_drop_prob=0.0), B, g())
+    assert torch.equal(every["proprio"], every["latents"]) and torch.equal(every["proprio"], every["generalist_actions"])
+
+
+class _RecordingModel(torch.nn.Module):
+    """Stands in for the SpecialistModel: records the drops `training_loss` passes."""
+
+    def forward(self, noisy, t, cond, drop):
+        self.drop = drop
+        return torch.zeros_like(noisy)
+
+
+def test_training_loss_drops_guided_conditions_together():
+    cfg, B = tiny_cfg(), 20_000
+    model, sched = _RecordingModel(), make_scheduler(tiny_cfg())
+    training_loss(model, cfg, sched, torch.zeros(B, 6, 3), make_cond(), generator=torch.Generator().manual_seed(0))
+    got = _drop_fractions(model.drop, cfg.guided_conditions)
+    expected = _expected_fractions(0.1, 0.5, 0.0, 0.0, 0.1)  # 0.1, 0.055, 0.81, 0.09
+    for k in expected:
+        assert abs(got[k] - expected[k]) < 0.01, (k, got[k], expected[k])
+    # the drops are condition_drops' own, drawn after the noise and the time steps
+    g = torch.Generator().manual_seed(0)
+    torch.randn(B, 6, 3, generator=g)
+    torch.randint(0, 100, (B,), generator=g)
+    ref = condition_drops(cfg, B, g)
+    assert all(torch.equal(model.drop[c], ref[c]) for c in ref)
+
+
+def test_old_config_dict_keeps_its_drop_probs_and_gets_the_uncond_defaults():
+    d = tiny_cfg().to_dict()
+    for k in ("uncond_prob", "uncond_stale_prob", "timestep_spacing"):
+        del d[k]  # saved before those fields existed, with the old independent 0.1 drops
+    d.update(proprio_drop_prob=0.1, latents_drop_prob=0.1)
+    cfg = SpecialistConfig.from_dict(d)
+    assert (cfg.proprio_drop_prob, cfg.latents_drop_prob, cfg.generalist_actions_drop_prob) == (0.1, 0.1, 0.1)
+    assert (cfg.uncond_prob, cfg.uncond_stale_prob) == (0.1, 0.5)
+    assert SpecialistConfig.from_dict(cfg.to_dict()) == cfg
+
+
+# --- DDIM timestep spacing ------------------------------------------------------------------------
+def _timesteps(cfg: SpecialistConfig, steps: int = 5) -> list[int]:
+    sched = make_scheduler(cfg)
+    sched.set_timesteps(steps)
+    return sched.timesteps.tolist()
+
+
+def test_new_configs_sample_from_the_last_training_step():
+    cfg = tiny_cfg()
+    assert cfg.timestep_spacing == "trailing" and paper().timestep_spacing == "trailing"
+    sched = make_scheduler(cfg)
+    assert sched.config.timestep_spacing == "trailing"
+    assert _timesteps(cfg) == [99, 79, 59, 39, 19]
+    assert _timesteps(tiny_cfg(timestep_spacing="leading")) == [80, 60, 40, 20, 0]
+    assert _timesteps(tiny_cfg(timestep_spacing="linspace")) == [99, 74, 50, 25, 0]
+    # the round trip keeps the new spacing; only a dict without the field is an old checkpoint
+    assert SpecialistConfig.from_dict(cfg.to_dict()).timestep_spacing == "trailing"
+    # schedulers that take the option get it too
+    assert make_scheduler(tiny_cfg(noise_scheduler_type="DDPM")).config.timestep_spacing == "trailing"
+
+
+def test_old_config_without_timestep_spacing_samples_as_before():
+    d = tiny_cfg().to_dict()
+    del d["timestep_spacing"]
+    cfg = SpecialistConfig.from_dict(d)
+    assert cfg.timestep_spacing == "leading" and _timesteps(cfg) == [80, 60, 40, 20, 0]
+    assert cfg == tiny_cfg(timestep_spacing="leading")
+    # other schedulers keep their own former default (DPM-Solver's is "linspace")
+    d["noise_scheduler_type"] = "DPMSolverMultistep"
+    assert SpecialistConfig.from_dict(d).timestep_spacing == "linspace"
+    d["noise_scheduler_type"] = "DDPM"
+    assert SpecialistConfig.from_dict(d).timestep_spacing == "leading"

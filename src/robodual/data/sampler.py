@@ -38,7 +38,10 @@ class ChunkSampler:
         # Exclusive end of each frame's episode (frames are stored episode after episode).
         change = np.flatnonzero(np.diff(ep)) + 1
         bounds = np.concatenate([change, [self.num_frames]])
-        self.episode_end = np.repeat(bounds, np.diff(np.concatenate([[0], bounds])))
+        starts = np.concatenate([[0], bounds[:-1]])
+        lengths = bounds - starts
+        self.episode_end = np.repeat(bounds, lengths)
+        self.episode_start = np.repeat(starts, lengths)  # each frame's episode's first frame
 
     def __len__(self) -> int:
         return self.num_frames

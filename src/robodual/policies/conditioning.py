@@ -1,5 +1,5 @@
 """Turning generalist outputs into the specialist's per-step condition: the shifted window and
-the latency-aware training offsets."""
+the latency-aware training pairs."""
 
 from __future__ import annotations
 
@@ -35,16 +35,22 @@ def shifted_window(
     return picked * mask[..., None].to(picked.dtype), mask
 
 
-def latency_offsets(
-    frames: np.ndarray, episode_end: np.ndarray, max_offset: int, rng: np.random.Generator
-) -> np.ndarray:
-    """Latency-aware augmentation (paper section 3.2): per sample an offset tau in [0, max_offset].
+def latency_pairs(
+    frames: np.ndarray, episode_start: np.ndarray, max_offset: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Latency-aware augmentation (paper section 3.2): pair each specialist frame with an older
+    generalist frame.
 
-    frames: global indices t of the frames the generalist saw; episode_end: exclusive end of each
-    frame's episode. The specialist then sees frame t + tau; offsets that would leave the episode
-    are clipped to its last frame (tau = end - 1 - t), so the pairing stays inside one episode.
+    frames: global indices s of the frames the specialist sees, drawn uniformly by the caller (so
+    every frame is trained on equally often); episode_start: the first frame of each frame's
+    episode. Per sample tau is uniform in [0, max_offset], independent of s, and the generalist saw
+    frame t = s - tau; near an episode's start tau is clipped to s - start (never the
+    specialist's frame), so the pairing stays inside one episode.
+    Returns (t, tau).
     """
     if max_offset < 0:
         raise ValueError(f"latency augmentation: max offset must be >= 0, got {max_offset}")
+    frames = np.asarray(frames, dtype=np.int64)
     tau = rng.integers(0, max_offset + 1, size=len(frames))
-    return np.minimum(tau, episode_end[frames] - 1 - frames).astype(np.int64)
+    tau = np.minimum(tau, frames - episode_start[frames]).astype(np.int64)
+    return frames - tau, tau

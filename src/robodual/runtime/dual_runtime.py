@@ -18,6 +18,7 @@ paper's blocking every-N-ticks scheme (see `channels.py`, `worker.py`).
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -50,13 +51,22 @@ class DualRuntime:
         first_output_timeout_s: float = 600.0,
     ):
         """specialist: a SpecialistPolicy trained with a generalist. image_keys: the cameras the
-        generalist reads (only those travel to it). staleness_limit: ticks (default 4 k_g).
+        generalist reads (only those travel to it). staleness_limit: ticks; by default the
+        checkpoint's own `latency_max`, the oldest output training paired the specialist with
+        (4 k_g for checkpoints that do not record it); a larger limit is allowed with a warning.
         period_s: the control period, for missed-deadline accounting."""
         self.specialist, self.channel, self.k_g = specialist, channel, int(k_g)
         self.image_keys = list(image_keys)
-        self.staleness_limit = int(staleness_limit if staleness_limit is not None else 4 * self.k_g)
+        trained = getattr(getattr(specialist, "config", None), "latency_max", None)
+        default = int(trained) if trained is not None else 4 * self.k_g
+        self.staleness_limit = int(staleness_limit if staleness_limit is not None else default)
         if self.staleness_limit < 0:
             raise ValueError(f"staleness_limit must be >= 0 ticks, got {self.staleness_limit}")
+        if trained is not None and self.staleness_limit > int(trained):
+            warnings.warn(
+                f"staleness limit {self.staleness_limit} ticks is beyond what the specialist was trained on "
+                f"(latency_max {int(trained)} ticks): older generalist outputs condition it out of distribution; "
+                f"train with --latency-max {self.staleness_limit} to cover them", stacklevel=2)
         self.period_s = period_s
         self.first_output_timeout_s = float(first_output_timeout_s)
         if specialist_threads:
@@ -74,6 +84,7 @@ class DualRuntime:
         self.tick = 0
         self.latest: GeneralistResult | None = None
         self.instruction: str | None = None
+        self._since = 0  # outputs of observations before this tick belong to an earlier instruction
 
     def _images(self, obs: dict) -> dict[str, np.ndarray]:
         missing = [k for k in self.image_keys if k not in obs]
@@ -82,7 +93,9 @@ class DualRuntime:
         return {k: np.asarray(obs[k]) for k in self.image_keys}
 
     def _take(self, res: GeneralistResult | None) -> None:
-        if res is not None and (self.latest is None or res.output.tick >= self.latest.output.tick):
+        if res is None or res.output.tick < self._since:
+            return  # computed for an earlier instruction: it must not condition this one
+        if self.latest is None or res.output.tick >= self.latest.output.tick:
             self.latest = res
 
     @property
@@ -96,13 +109,18 @@ class DualRuntime:
         tick = self.tick
         self.tick += 1
         if instruction != self.instruction:  # a new task: nothing of the old one may condition it
-            self.instruction, self.latest = instruction, None
+            if self.instruction is not None:
+                self.specialist.reset()  # nor blend into its actions through temporal aggregation
+                if hasattr(self.channel, "reset"):
+                    self.channel.reset()  # calls in flight for the old instruction are dropped
+            self.instruction, self.latest, self._since = instruction, None, tick
         images = self._images(obs)
         t_channel = time.perf_counter()
         self._take(self.channel.poll(tick))
-        waited = self.latest is None and tick == 0
+        waited = self.latest is None and tick == self._since
         if waited:
-            # Episode start: the robot waits for the first plan rather than move unguided.
+            # An episode's (or a new instruction's) first tick: the robot waits for the first plan
+            # rather than move unguided.
             self._take(self.channel.wait(images, instruction, tick, self.first_output_timeout_s))
         elif self.channel.idle:
             self.channel.submit(images, instruction, tick)
@@ -115,6 +133,9 @@ class DualRuntime:
             self.records.append(TickRecord(tick, 0.0, age, out.tick if out else None,
                                            self.latest.latency_s * 1e3 if self.latest else None, 0,
                                            tick_ms=(time.perf_counter() - t_start) * 1e3, episode=self.episode))
+            # the robot holds: chunks predicted for the ticks it holds through must not be
+            # executed when control resumes, so temporal aggregation starts afresh
+            self.specialist.reset()
             raise StaleGeneralistError(tick, age, self.staleness_limit)
         t0 = time.perf_counter()
         action = self.specialist.select_action(obs, instruction, generalist=out, age=age)

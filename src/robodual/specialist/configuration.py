@@ -17,6 +17,10 @@ ENCODERS = ("vit", "hf")
 GUIDABLE = ("proprio", "latents", "generalist_actions")
 PREDICTION_TYPES = ("sample", "epsilon", "v_prediction")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
+# The spacing a config saved before `timestep_spacing` existed was sampled with: the scheduler
+# class's own default (diffusers' DDIM and DDPM: "leading"; DPM-Solver, Euler, UniPC: "linspace").
+_LEGACY_SPACING = {"DDIMScheduler": "leading", "DDPMScheduler": "leading", "DPMSolverMultistepScheduler": "linspace"}
 # Short names of the schedulers the project uses (LeRobot's diffusion config spells them so); any
 # other diffusers scheduler class is accepted by its class name, with or without "Scheduler".
 SCHEDULER_ALIASES = {
@@ -59,6 +63,23 @@ def scheduler_class(name: str) -> type:
             f"(constructor lacks {missing}, methods lack {lacks}); expected a scheduler like DDIM, DDPM or DPMSolverMultistep"
         )
     return cls
+
+
+def legacy_timestep_spacing(name: str) -> str:
+    """The timestep spacing scheduler `name` used before `SpecialistConfig.timestep_spacing`
+    existed: the class's own default ("leading" for DDIM and DDPM). "leading" for a name that
+    is no usable scheduler (validation then names the bad `noise_scheduler_type`)."""
+    if not isinstance(name, str) or not name:
+        return "leading"
+    cls_name = scheduler_class_name(name)
+    if cls_name in _LEGACY_SPACING:
+        return _LEGACY_SPACING[cls_name]
+    try:
+        default = inspect.signature(scheduler_class(name).__init__).parameters.get("timestep_spacing")
+    except ValueError:
+        return "leading"
+    value = None if default is None else default.default
+    return value if value in TIMESTEP_SPACINGS else "leading"
 
 
 def _fail(owner: str, name: str, expected: str, value: Any) -> None:
@@ -183,19 +204,42 @@ class SpecialistConfig:
             this field load as "DDIM".
         num_train_timesteps: diffusion steps T in training. Paper: 100 (appendix A, section 3.3).
         num_inference_steps: denoising steps at inference. Paper: 5 (appendix A).
+        timestep_spacing: how the inference steps are picked among the training steps, one of
+            TIMESTEP_SPACINGS, passed to schedulers that take it. Not in the paper: "trailing",
+            i.e. [99, 79, 59, 39, 19] for 5 of 100 steps, so the first step starts at the last
+            training step, where the input is (almost) pure noise as sampling's is; diffusers'
+            DDIM default "leading" gives [80, 60, 40, 20, 0], whose first step labels pure noise
+            t = 80 although a training input at t = 80 still carries sqrt(abar) ~ 0.29 of signal,
+            and never uses t = 99. A config saved without this field (`from_dict`) loads with the
+            scheduler's own default, "leading" for DDIM, which its checkpoint was trained and
+            evaluated with.
         beta_schedule: noise schedule, one of BETA_SCHEDULES. Not stated in the paper:
             "squaredcos_cap_v2" (as Diffusion Policy).
         prediction_type: what the denoiser predicts: "sample" (the paper's choice, appendix A),
             "epsilon" (the paper's equation 2) or "v_prediction".
         clip_sample: clip the predicted clean sample to [-1, 1] (actions are normalised to it)
             in schedulers that take the option (DDIM, DDPM). Not in the paper: True.
-        proprio_drop_prob: chance to drop the proprio condition in training (classifier-free
-            guidance). Paper: 0.1 (appendix B).
-        latents_drop_prob: chance to drop the generalist latents in training. Paper: 0.1
-            (appendix B).
+        uncond_prob: classifier-free guidance drop rate: per training sample, the chance that
+            every condition of `guided_conditions` is dropped together, i.e. the exact
+            unconditional branch sampling evaluates (`diffusion.guidance_drop`). Paper: 0.1, the
+            "condition drop chance" (appendix B). Independent per-condition drops at that rate
+            would train the joint drop on only ~1% of samples.
+        uncond_stale_prob: share of those unconditional samples whose generalist actions are
+            dropped too: the unconditional branch of a stale tick (the generalist's output is
+            older than the shifted window, so the window is empty). Not in the paper: 0.5, so
+            both unconditional branches the runtime uses are trained about equally (5% of
+            samples each with the defaults). Irrelevant when guided_conditions holds
+            "generalist_actions" (then every unconditional sample drops them).
+        proprio_drop_prob: extra chance to drop the proprio condition alone in training,
+            independent of `uncond_prob`. Not in the paper: 0 (the paper's 0.1 is
+            `uncond_prob`); configs saved with 0.1 (the earlier independent scheme) keep it, in
+            addition to `uncond_prob`.
+        latents_drop_prob: extra chance to drop the generalist latents alone in training, as
+            `proprio_drop_prob`. Not in the paper: 0.
         generalist_actions_drop_prob: chance to drop the discretised generalist actions in
-            training. Not in the paper: 0.1; it trains the branch the runtime falls back to when
-            the generalist's output is older than the shifted window.
+            training, independent of the other conditions. Not in the paper: 0.1; it trains the
+            conditional branch the runtime falls back to when the generalist's output is older
+            than the shifted window.
         guidance_scale: classifier-free guidance scale w_g (1 disables guidance). Paper: 3
             (appendix A).
         guided_conditions: the conditions replaced by their null in the unconditional branch,
@@ -224,11 +268,14 @@ class SpecialistConfig:
     noise_scheduler_type: str = "DDIM"
     num_train_timesteps: int = 100
     num_inference_steps: int = 5
+    timestep_spacing: str = "trailing"
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"
     clip_sample: bool = True
-    proprio_drop_prob: float = 0.1
-    latents_drop_prob: float = 0.1
+    uncond_prob: float = 0.1
+    uncond_stale_prob: float = 0.5
+    proprio_drop_prob: float = 0.0
+    latents_drop_prob: float = 0.0
     generalist_actions_drop_prob: float = 0.1
     guidance_scale: float = 3.0
     guided_conditions: tuple[str, ...] = ("proprio", "latents")
@@ -254,7 +301,11 @@ class SpecialistConfig:
         if len(self.betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in self.betas):
             _fail(owner, "betas", "two numbers in [0, 1)", self.betas)
         _bool(owner, self, "use_proprio", "use_sensors", "use_latents", "use_generalist_actions", "clip_sample")
-        _probability(owner, self, "dropout", "proprio_drop_prob", "latents_drop_prob", "generalist_actions_drop_prob")
+        _probability(owner, self, "dropout", "uncond_prob", "proprio_drop_prob", "latents_drop_prob",
+                     "generalist_actions_drop_prob")
+        s = self.uncond_stale_prob  # a share of the unconditional samples: 1 (always stale) is allowed
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or not 0.0 <= s <= 1.0:
+            _fail(owner, "uncond_stale_prob", "a probability in [0, 1]", s)
         if self.width % self.heads or (self.width // self.heads) % 2:
             _fail(owner, "width", f"a multiple of heads {self.heads} with an even head size (RoPE)", self.width)
         if not isinstance(self.noise_scheduler_type, str) or not self.noise_scheduler_type:
@@ -265,6 +316,8 @@ class SpecialistConfig:
         if self.num_inference_steps > self.num_train_timesteps:
             _fail(owner, "num_inference_steps", f"<= num_train_timesteps ({self.num_train_timesteps})",
                   self.num_inference_steps)
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            _fail(owner, "timestep_spacing", f"one of {TIMESTEP_SPACINGS}", self.timestep_spacing)
         if self.beta_schedule not in BETA_SCHEDULES:
             _fail(owner, "beta_schedule", f"one of {BETA_SCHEDULES}", self.beta_schedule)
         if self.prediction_type not in PREDICTION_TYPES:
@@ -296,12 +349,17 @@ class SpecialistConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SpecialistConfig":
         """The inverse of `to_dict`. Missing fields take their defaults (a config saved before
-        `noise_scheduler_type` existed loads as DDIM); unknown fields are an error naming them."""
+        `noise_scheduler_type` existed loads as DDIM; one without `uncond_prob` gets the current
+        drop scheme), except `timestep_spacing`: a config saved without it loads with the
+        spacing its checkpoint was sampled with, the scheduler's own default ("leading" for
+        DDIM), not the new default "trailing". Unknown fields are an error naming them."""
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"specialist config: unknown fields {sorted(unknown)}; known fields: {sorted(known)}")
         d = dict(d)
+        if "timestep_spacing" not in d:
+            d["timestep_spacing"] = legacy_timestep_spacing(d.get("noise_scheduler_type", "DDIM"))
         sensor_fields = {f.name for f in fields(SensorConfig)}
         sensors = []
         for s in d.pop("sensors", []):

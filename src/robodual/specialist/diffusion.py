@@ -24,7 +24,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 
 from ..records import SpecialistCondition
 from . import inference as _inference
-from .configuration import SpecialistConfig, scheduler_class
+from .configuration import GUIDABLE, SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
 INFERENCE_MODES = ("auto", "fast", "eager")
@@ -33,7 +33,9 @@ INFERENCE_MODES = ("auto", "fast", "eager")
 def make_scheduler(cfg: SpecialistConfig) -> SchedulerMixin:
     """The diffusers scheduler `cfg.noise_scheduler_type` names, built from the config's diffusion
     fields; options the scheduler class does not take (e.g. DPM-Solver's missing clip_sample)
-    are left out. DDIM is exactly the paper's: 100 steps, squared cosine, no thresholding."""
+    are left out. DDIM is exactly the paper's: 100 steps, squared cosine, no thresholding; its 5
+    inference steps are [99, 79, 59, 39, 19] with the default `timestep_spacing` "trailing"
+    ([80, 60, 40, 20, 0] with "leading", which configs saved before the field existed load as)."""
     cls = scheduler_class(cfg.noise_scheduler_type)
     options = dict(
         num_train_timesteps=cfg.num_train_timesteps,
@@ -43,6 +45,7 @@ def make_scheduler(cfg: SpecialistConfig) -> SchedulerMixin:
         clip_sample_range=1.0,
         set_alpha_to_one=True,
         steps_offset=0,
+        timestep_spacing=cfg.timestep_spacing,
     )
     params = inspect.signature(cls.__init__).parameters
     return cls(**{k: v for k, v in options.items() if k in params})
@@ -80,20 +83,15 @@ def training_loss(
 ) -> torch.Tensor:
     """Denoising loss on normalised actions (B, k_s, A); action_mask (B, k_s) marks real (not padded) steps.
 
-    `model` may be a DistributedDataParallel wrapper of the SpecialistModel. Each condition is
-    dropped per sample with its configured probability, so the unconditional branch used by
-    guidance is trained too.
+    `model` may be a DistributedDataParallel wrapper of the SpecialistModel. Conditions are
+    dropped per sample as `condition_drops` says, so both guidance branches sampling evaluates
+    are trained.
     """
     B, device = actions.shape[0], actions.device
-    rand = lambda *shape: torch.rand(*shape, generator=generator, device=device)  # noqa: E731
     noise = torch.randn(actions.shape, generator=generator, device=device, dtype=actions.dtype)
     t = torch.randint(0, scheduler.config.num_train_timesteps, (B,), generator=generator, device=device)
     noisy = add_noise(scheduler, actions, noise, t)
-    drop = {
-        "proprio": rand(B) < cfg.proprio_drop_prob,
-        "latents": rand(B) < cfg.latents_drop_prob,
-        "generalist_actions": rand(B) < cfg.generalist_actions_drop_prob,
-    }
+    drop = condition_drops(cfg, B, generator, device)
     pred = model(noisy, t, cond, drop)
     if cfg.prediction_type == "sample":
         target = actions
@@ -109,6 +107,40 @@ def training_loss(
         return err.mean()
     m = action_mask.float()
     return (err * m).sum() / m.sum().clamp_min(1.0)
+
+
+def condition_drops(
+    cfg: SpecialistConfig, batch: int, generator: torch.Generator | None = None, device: torch.device | str | None = None
+) -> dict[str, torch.Tensor]:
+    """The training drops: condition name (every entry of GUIDABLE) -> (batch,) bool, True drops it.
+
+    A sample is unconditional with probability `cfg.uncond_prob` (the paper's 0.1): then every
+    guided condition is dropped together, the exact branch `guidance_drop` builds at sampling;
+    of those, a share `cfg.uncond_stale_prob` drops the generalist actions too, the
+    unconditional branch of a stale tick (empty window). Independently of that, each condition
+    is dropped alone with its `*_drop_prob` (generalist actions 0.1: the conditional branch of a
+    stale tick; proprio and latents 0 by default). With the defaults and guided_conditions
+    (proprio, latents): 81% of samples fully conditional, 9% conditional without generalist
+    actions, 4.5% unconditional with them and 5.5% fully null.
+
+    Drawing independent drops per condition at 0.1 instead would train the joint drop that
+    guidance uses on ~1% of samples and the fully null one on ~0.1%, and guidance at scale 3
+    (3 cond - 2 uncond) doubles every error of that branch. The draws come from `generator`
+    in a fixed order (5 uniform vectors), so training stays deterministic.
+    """
+    rand = lambda: torch.rand(batch, generator=generator, device=device)  # noqa: E731
+    probs = {
+        "proprio": cfg.proprio_drop_prob,
+        "latents": cfg.latents_drop_prob,
+        "generalist_actions": cfg.generalist_actions_drop_prob,
+    }
+    drop = {c: rand() < probs[c] for c in GUIDABLE}
+    uncond = rand() < cfg.uncond_prob
+    stale = uncond & (rand() < cfg.uncond_stale_prob)
+    for c in cfg.guided_conditions:
+        drop[c] = drop[c] | uncond
+    drop["generalist_actions"] = drop["generalist_actions"] | stale
+    return drop
 
 
 def guidance_drop(cfg: SpecialistConfig, batch: int, device: torch.device) -> dict[str, torch.Tensor]:

@@ -225,7 +225,7 @@ class DDIMSteps:
 
     The coefficients are the same 0-d tensors, combined by the same operations in the same order
     as in diffusers' `DDIMScheduler.step`, so results are bitwise identical (checked by
-    tests/test_bench.py). A scheduler it does not reproduce (`exact` False: dynamic
+    tests/test_bench.py for every `timestep_spacing`). A scheduler it does not reproduce (`exact` False: dynamic
     thresholding, another scheduler class) is stepped by its own `step`.
     """
 
@@ -243,6 +243,9 @@ class DDIMSteps:
             return
         ratio = c.num_train_timesteps // scheduler.num_inference_steps
         for t in self.timesteps.tolist():
+            # diffusers' previous step, whatever the spacing: t - T // steps, not the next entry
+            # of `timesteps` (they differ when steps does not divide T). Negative (trailing's
+            # last step 19 - 20 = -1, leading's 0 - 20) -> final_alpha_cumprod (1: set_alpha_to_one).
             prev = t - ratio
             a_t = scheduler.alphas_cumprod[t]
             a_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod

@@ -70,6 +70,16 @@ def distributed(device: str) -> Iterator[DistInfo]:
         cleanup()
 
 
+def run_training(tc: TrainConfig, build_task: Callable[[TrainConfig, torch.device], TrainTask], resume: bool = False,
+                 progress: bool = True) -> Path:
+    """Resolve the run (resume or new), build the trainer's task on this rank's device, train."""
+    with distributed(tc.device) as info:
+        if tc.threads:
+            torch.set_num_threads(tc.threads)
+        tc, ckpt = resolve_run(tc, resume)
+        return train_loop(tc, info, build_task(tc, info.device), ckpt, progress)
+
+
 def resolve_run(tc: TrainConfig, resume: bool) -> tuple[TrainConfig, Path | None]:
     """The config to train with and the checkpoint to resume from; writes nothing.
 

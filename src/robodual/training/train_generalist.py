@@ -21,8 +21,8 @@ from ..generalist.configuration import CONFIG_CLASSES, GeneralistConfig
 from ..policies.generalist_policy import GeneralistPolicy
 from .augment import random_shift
 from .config import GeneralistTrainConfig
-from .loop import TrainTask, distributed, resolve_run, train_loop
-from .train_specialist import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats
+from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats
+from .loop import TrainTask, run_training
 
 
 def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tuple[GeneralistConfig, dict]:
@@ -53,12 +53,7 @@ def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tu
 def train_generalist(tc: GeneralistTrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """Train and return the directory of the final policy (EMA weights when EMA is on). Everything
     is validated before the run directory is written."""
-    with distributed(tc.device) as info:
-        if tc.threads:
-            torch.set_num_threads(tc.threads)
-        tc, ckpt = resolve_run(tc, resume)
-        task = build_task(tc, info.device)
-        return train_loop(tc, info, task, ckpt, progress)
+    return run_training(tc, build_task, resume, progress)
 
 
 def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:

@@ -12,46 +12,14 @@ import torch
 from ..common.images import images_to_tensor
 from ..data import LeRobotDataset
 from ..data.sampler import ChunkSampler
-from ..data.stats import NormStats
-from ..policies.conditioning import latency_offsets
+from ..policies.conditioning import latency_pairs
 from ..policies.specialist_policy import GENERALIST_ACTION_STATS, SpecialistPolicy, SpecialistPolicyConfig
 from ..specialist.configuration import preset
 from .augment import random_shift
 from .config import SpecialistTrainConfig
 from .generalist_source import GeneralistSource
-from .loop import TrainTask, distributed, resolve_run, train_loop
-
-STATE_KEY, ACTION_KEY = "observation.state", "action"
-
-
-def dataset_image_keys(ds: LeRobotDataset, cameras: list[str] | None) -> list[str]:
-    keys = ds.image_keys
-    if not cameras:
-        return keys
-    out = []
-    for cam in cameras:
-        key = cam if cam.startswith("observation.") else f"observation.images.{cam}"
-        if key not in keys:
-            raise ValueError(f"camera {cam!r} is not in the dataset; it has {keys}")
-        out.append(key)
-    return out
-
-
-def dataset_stats(ds: LeRobotDataset, keys: tuple[str, ...]) -> dict[str, NormStats]:
-    """Normalisation stats of `keys` from the dataset's meta/stats.json, with errors that say what is wrong."""
-    out = {}
-    for key in keys:
-        if key not in ds.stats:
-            raise ValueError(f"dataset {ds.root}: meta/stats.json has no stats for {key!r}")
-        try:
-            out[key] = NormStats.from_stats(ds.stats[key])
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"dataset {ds.root}: bad stats for {key!r} in meta/stats.json: {e}") from None
-        for name in ("min", "max", "mean", "std"):
-            if not np.all(np.isfinite(getattr(out[key], name))):
-                raise ValueError(f"dataset {ds.root}: stats for {key!r} have a non-finite {name}")
-    return out
-
+from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats
+from .loop import TrainTask, run_training
 
 def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim: int) -> SpecialistPolicyConfig:
     for key in (STATE_KEY, ACTION_KEY):
@@ -84,12 +52,7 @@ def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim:
 def train_specialist(tc: SpecialistTrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """Train and return the directory of the final policy (EMA weights). Everything is validated
     (config, dataset, stats, generalist, cache) before the run directory is written."""
-    with distributed(tc.device) as info:
-        if tc.threads:
-            torch.set_num_threads(tc.threads)
-        tc, ckpt = resolve_run(tc, resume)
-        task = build_task(tc, info.device)
-        return train_loop(tc, info, task, ckpt, progress)
+    return run_training(tc, build_task, resume, progress)
 
 
 def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
@@ -131,11 +94,12 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
             b = sampler.sample(tc.batch_size, rng)
             cond = {"instructions": [tasks[int(i)] for i in b["task_index"]]}
         else:
-            # Latency-aware augmentation: the generalist saw frame t, the specialist sees t + tau
-            # and denoises the actions from t + tau on, conditioned on the shifted window.
-            t = rng.integers(0, sampler.num_frames, size=tc.batch_size)
-            tau = latency_offsets(t, sampler.episode_end, latency_max, rng)
-            b = sampler.gather(t + tau)
+            # Latency-aware augmentation: the specialist sees frame s (uniform over the data) and
+            # denoises the actions from s on, conditioned on the output of the generalist for
+            # frame t = s - tau through the shifted window.
+            s = rng.integers(0, sampler.num_frames, size=tc.batch_size)
+            t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
+            b = sampler.gather(s)
             cond = {"generalist": gsrc.outputs(t, columns), "age": torch.as_tensor(tau, device=device)}
         return {
             "state": torch.as_tensor(b["state"], device=device),
