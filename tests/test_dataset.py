@@ -530,3 +530,20 @@ def test_normstats_numpy_torch_and_serialization():
     assert ns.unnormalize(batch).shape == (2, 8, 3)
     ms = NormStats.from_stats(st, mode="mean_std")
     np.testing.assert_allclose(ms.unnormalize(ms.normalize(x)), x)
+
+
+def test_a_nearly_constant_dimension_does_not_blow_deviations_up():
+    """A range of 2e-6 (an ALOHA joint that barely moves) below the 1e-4 floor maps to 0, instead of an
+    input 1e-4 off becoming 100; statistics saved without a floor load with the old one and act the same."""
+    st = {"mean": [0.0, 0.0], "std": [1.0, 1e-6], "min": [-1.0, 0.0], "max": [1.0, 2e-6]}
+    ns = NormStats.from_stats(st)
+    x = np.array([0.5, 1e-4])
+    y = ns.normalize(x)
+    assert y[0] == pytest.approx(0.5) and y[1] == 0.0
+    assert ns.unnormalize(y)[1] == pytest.approx(1e-6)
+    again = NormStats.from_dict(json.loads(json.dumps(ns.to_dict())))
+    assert again.eps == ns.eps == 1e-4 and np.array_equal(again.normalize(x), y)
+    legacy = ns.to_dict()
+    del legacy["eps"]  # as checkpoints wrote it before the floor was recorded
+    old = NormStats.from_dict(legacy)
+    assert old.eps == 1e-8 and old.normalize(x)[1] == pytest.approx(99.0)

@@ -303,3 +303,24 @@ def test_train_generalist_drives_the_hf_backend_with_grad_accumulation(model_dir
     policy = from_pretrained(tmp_path / "run")
     obs = {CAM: np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
     assert policy.select_action(obs, "push the block").shape == (4,)
+
+
+def test_an_openvla_checkpoint_gets_openvla_token_order_without_a_flag(model_dir, tmp_path):
+    """OpenVLA maps bin 0 to the last action id. A checkpoint that is OpenVLA's (here: the tiny
+    model's config carrying OpenVLA's norm_stats) is read in that order by default, and a contrary
+    explicit order is refused; other models keep ascending."""
+    assert HFGeneralist(make_config(model_dir), device="cpu").config.action_token_order == "ascending"
+    ovla = shutil.copytree(model_dir, tmp_path / "openvla_like")
+    cfg = json.loads((ovla / "config.json").read_text())
+    cfg["norm_stats"] = {"bridge_orig": {"action": {"q01": [0.0] * A, "q99": [1.0] * A}}}
+    (ovla / "config.json").write_text(json.dumps(cfg))
+    gen = HFGeneralist(make_config(ovla), device="cpu")
+    assert gen.config.action_token_order == "descending"
+    lo = gen.encode_actions(torch.full((1, K, A), -1.0)).view(1, K, A + 1)[0, 0, 0]
+    assert lo.item() == gen.end_action_id - 1
+    with pytest.raises(ValueError, match="OpenVLA checkpoint"):
+        HFGeneralist(make_config(ovla, action_token_order="ascending"), device="cpu")
+    # the resolved order is what a saved policy records
+    policy = GeneralistPolicy(gen, {"action": NormStats.identity(A)})
+    saved = json.loads((policy.save_pretrained(tmp_path / "p") / "config.json").read_text())
+    assert saved["generalist"]["action_token_order"] == "descending"

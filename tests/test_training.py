@@ -141,3 +141,40 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error(dataset, tmp_path):
     (pdir / "config.json").write_text(json.dumps(c))
     with pytest.raises(ValueError, match="does not match its config"):
         from_pretrained(pdir)
+
+
+def test_weight_decay_skips_norms_biases_embeddings_and_null_tokens():
+    from robodual.generalist.configuration import TinyGeneralistConfig
+    from robodual.generalist.tiny import TinyGeneralist
+    from robodual.policies.specialist_policy import SpecialistPolicy, SpecialistPolicyConfig
+    from robodual.specialist.configuration import preset
+    from robodual.data.stats import NormStats
+    from robodual.training.loop import parameter_groups
+
+    spec = preset("cpu", sensor_names=["observation.images.rgb"], action_dim=4, proprio_dim=4, latent_dim=8,
+                  image_size=16, **TINY)
+    dit = SpecialistPolicy(SpecialistPolicyConfig(spec), {"action": NormStats.identity(4),
+                                                           "observation.state": NormStats.identity(4)}).model
+    gen = TinyGeneralist(TinyGeneralistConfig(action_dim=4, image_keys=["observation.images.rgb"], image_size=16,
+                                              width=32, layers=1, heads=2, vision_layers=1))
+    for model in (dit, gen):
+        decay, rest = parameter_groups(model, 0.01)
+        assert decay["weight_decay"] == 0.01 and rest["weight_decay"] == 0.0
+        names = {id(p): n for n, p in model.named_parameters()}
+        no_decay = {names[id(p)] for p in rest["params"]}
+        decayed = {names[id(p)] for p in decay["params"]}
+        assert len(no_decay) + len(decayed) == sum(1 for _ in model.parameters())
+        assert all(p.ndim >= 2 for p in decay["params"])  # only matrices of linear / conv layers
+        assert not [n for n in decayed if n.endswith("bias") or "norm" in n or "null" in n or "register" in n
+                    or "embed" in n.split(".")[0] or n in ("pos",)]
+        assert any("bias" in n for n in no_decay) and any("norm" in n for n in no_decay)
+        assert not [n for n in no_decay if n.endswith("in_proj_weight")]  # attention input projections decay
+    assert any("null" in n for n in {n for n, _ in dit.named_parameters()} & no_decay_names(dit))
+    assert "register" in no_decay_names(dit) and "pos" in no_decay_names(gen) and "embed.weight" in no_decay_names(gen)
+
+
+def no_decay_names(model):
+    from robodual.training.loop import parameter_groups
+
+    names = {id(p): n for n, p in model.named_parameters()}
+    return {names[id(p)] for p in parameter_groups(model, 0.01)[1]["params"]}

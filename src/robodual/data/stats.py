@@ -225,12 +225,22 @@ def _as_array(v) -> np.ndarray:
     return np.asarray(v, dtype=np.float64)
 
 
+#: The min-max range floor of new statistics (see NormStats).
+RANGE_FLOOR = 1e-4
+#: The floor of statistics saved before it was recorded.
+LEGACY_RANGE_FLOOR = 1e-8
+
+
 @dataclass(eq=False)
 class NormStats:
     """Per-dimension stats of one feature, and the normalization policies apply to it.
 
     ``mode="min_max"`` (default) maps ``[min, max]`` to ``[-1, 1]``; dimensions whose range is below
-    ``eps`` (constant in the data) map to 0 and unnormalize back to their constant value.
+    ``eps``, the range floor, map to 0 and unnormalize back to their centre value: they were (nearly)
+    constant in the data, and scaling by their tiny range would blow any deviation up (a range of
+    2e-6 would map an input 1e-4 off to 100). The floor is ``RANGE_FLOOR`` (1e-4, as Diffusion
+    Policy's ``range_eps``) for new statistics; it is saved with them, and statistics saved without
+    it load with the 1e-8 they were made with, so existing checkpoints act the same.
     ``mode="mean_std"`` maps to ``(x - mean) / std`` (std guarded by ``eps``).
 
     ``normalize``/``unnormalize`` accept numpy arrays or torch tensors whose trailing dimensions
@@ -243,7 +253,7 @@ class NormStats:
     min: np.ndarray
     max: np.ndarray
     mode: str = "min_max"
-    eps: float = 1e-8
+    eps: float = RANGE_FLOOR
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -269,7 +279,7 @@ class NormStats:
         return cls(mean=z, std=z + 1, min=z - 1, max=z + 1)
 
     @classmethod
-    def from_stats(cls, stats: dict[str, Any], mode: str = "min_max", eps: float = 1e-8) -> NormStats:
+    def from_stats(cls, stats: dict[str, Any], mode: str = "min_max", eps: float = RANGE_FLOOR) -> NormStats:
         """From one feature's stats dict (as in ``LeRobotDataset.stats[key]``)."""
         missing = [k for k in ("mean", "std", "min", "max") if k not in stats]
         if missing:
@@ -294,7 +304,7 @@ class NormStats:
             np.asarray(d["min"], dtype=np.float64),
             np.asarray(d["max"], dtype=np.float64),
             mode=d.get("mode", "min_max"),
-            eps=float(d.get("eps", 1e-8)),
+            eps=float(d.get("eps", LEGACY_RANGE_FLOOR)),
         )
 
     @property

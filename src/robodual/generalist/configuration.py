@@ -155,7 +155,9 @@ class HFGeneralistConfig(GeneralistConfig):
         action_vocab_size: vocabulary whose last n_bins ids are the actions (None: the tokenizer's
             base vocabulary, without added tokens).
         action_token_order: "ascending" (bin 0 -> the first action id) or "descending" (bin 0 ->
-            the last id: OpenVLA's order).
+            the last id: OpenVLA's order). None (default): read from the checkpoint: descending
+            for an OpenVLA checkpoint (model_type "openvla", or a config carrying OpenVLA's
+            norm_stats), ascending otherwise; saved resolved.
         separator_after_prompt: append the separator to the prompt (OpenVLA's token 29871).
         image_placeholder: image token per camera in the prompt (None: the processor's).
         dtype: "auto" (bfloat16 on CUDA, float32 on CPU), "bfloat16", "float16" or "float32".
@@ -174,7 +176,7 @@ class HFGeneralistConfig(GeneralistConfig):
     trust_remote_code: bool = False
     separator_token: str | None = None
     action_vocab_size: int | None = None
-    action_token_order: str = "ascending"
+    action_token_order: str | None = None
     separator_after_prompt: bool = False
     image_placeholder: str | None = None
     dtype: str = "auto"
@@ -185,7 +187,7 @@ class HFGeneralistConfig(GeneralistConfig):
         super().validate()
         if not self.model_path:
             raise ValueError("generalist config: backend 'hf' needs model_path (a local model directory)")
-        if self.action_token_order not in ("ascending", "descending"):
+        if self.action_token_order not in (None, "ascending", "descending"):
             raise ValueError(
                 f"generalist config: action_token_order must be 'ascending' or 'descending', got {self.action_token_order!r}"
             )

@@ -125,6 +125,24 @@ def _load_model(d: Path, cfg: HFGeneralistConfig, dtype: torch.dtype):
     raise ValueError(f"hf generalist: no model class could load {str(d)!r}{hint}: " + "; ".join(errors))
 
 
+def is_openvla(model_config) -> bool:
+    """An OpenVLA checkpoint (not merely a Prismatic VLM): its config names the type or carries the
+    action normalisation statistics OpenVLA saves."""
+    return getattr(model_config, "model_type", "") == "openvla" or getattr(model_config, "norm_stats", None) is not None
+
+
+def resolve_action_token_order(order: str | None, model_config, where) -> str:
+    """OpenVLA maps bin 0 to the last action id; loading its checkpoint must use that order without a
+    flag, and an explicit contrary order would silently scramble its pretrained actions: refused."""
+    native = "descending" if is_openvla(model_config) else None
+    if order is None:
+        return native or "ascending"
+    if native is not None and order != native:
+        raise ValueError(f"hf generalist: {str(where)!r} is an OpenVLA checkpoint, whose action tokens are in "
+                         f"{native} order; action_token_order={order!r} contradicts it (leave it unset)")
+    return order
+
+
 def _to_pil(x) -> list:
     """One camera: uint8 (B, H, W, 3) / (H, W, 3), or float (B, 3, H, W) in [0, 1] -> B PIL images."""
     from PIL import Image
@@ -203,6 +221,7 @@ class HFGeneralist(Generalist):
         core = _load_model(load_dir, config, self.dtype)
         self.model_type = getattr(core.config, "model_type", "")
         self._prismatic = self.model_type in PRISMATIC_TYPES
+        config.action_token_order = resolve_action_token_order(config.action_token_order, core.config, load_dir)
 
         self._setup_tokens(load_dir, core)
         self._image_placeholder = self._default_placeholder() if config.image_placeholder is None \

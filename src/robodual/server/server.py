@@ -248,7 +248,6 @@ class PolicyServer:
             # Authenticated clients only compete for the session, so a rejected one never holds it.
             if not self._session.acquire(blocking=False):
                 self._reply(ws, {"type": "busy", "message": "this policy is serving another robot session"})
-                ws.close()
                 return
             try:
                 self._count("sessions")
@@ -261,8 +260,9 @@ class PolicyServer:
             pass
 
     def _error_and_close(self, ws, message: str) -> bool:
+        """The last word to a connection: once the handler returns (and the session, if any, is
+        released) websockets closes it."""
         self._reply(ws, {"type": "error", "message": message})
-        ws.close()
         return False
 
     def _authenticate(self, ws, sock) -> bool:
@@ -271,7 +271,6 @@ class PolicyServer:
         with self._lock:
             deadline = self._pending.get(sock) if sock is not None else time.monotonic() + self.hello_timeout_s
         if deadline is None:  # already evicted to make room for a newer connection
-            ws.close()
             return False
         ip = _peer_ip(ws)
         for _ in range(MAX_PRE_AUTH_MESSAGES):

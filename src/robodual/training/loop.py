@@ -102,6 +102,27 @@ def resolve_run(tc: TrainConfig, resume: bool) -> tuple[TrainConfig, Path | None
     return saved, ckpt
 
 
+#: modules whose `weight` is decayed; every other parameter (biases, norms, embeddings, positional
+#: parameters, null tokens, registers) is not, as in LeRobot and nanoGPT
+DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW parameter groups: the weights of linear and convolution layers with `weight_decay`,
+    all other trainable parameters without it."""
+    decay: dict[int, nn.Parameter] = {}
+    for module in model.modules():
+        if isinstance(module, DECAYED_MODULES):
+            weights = [module.weight]
+        elif isinstance(module, nn.MultiheadAttention):  # its input projection is a bare parameter
+            weights = [module.in_proj_weight, module.q_proj_weight, module.k_proj_weight, module.v_proj_weight]
+        else:
+            continue
+        decay.update({id(w): w for w in weights if w is not None and w.requires_grad})
+    rest = [p for p in model.parameters() if p.requires_grad and id(p) not in decay]
+    return [{"params": list(decay.values()), "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+
+
 def _amp(tc: TrainConfig, device: torch.device) -> bool:
     return tc.mixed_precision == "bf16" or (tc.mixed_precision == "auto" and device.type == "cuda")
 
@@ -115,12 +136,16 @@ def train_loop(tc: TrainConfig, info: DistInfo, task: TrainTask, ckpt: Path | No
     amp = _amp(tc, device)
     model = task.model
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=task.lr, weight_decay=task.weight_decay, betas=task.betas)
+    state = load_training_state(ckpt) if ckpt is not None else None
+    if state is not None and len(state["optimizer"]["param_groups"]) == 1:
+        groups = params  # a run started before weight decay was split by parameter kind resumes as it began
+    else:
+        groups = parameter_groups(model, task.weight_decay)
+    optimizer = torch.optim.AdamW(groups, lr=task.lr, weight_decay=task.weight_decay, betas=task.betas)
     lr_sched = get_cosine_schedule_with_warmup(optimizer, tc.effective_warmup, tc.steps)
     ema = EMAModel(params, decay=tc.ema_decay, use_ema_warmup=True, power=tc.ema_power) if tc.ema_decay > 0 else None
     start = 0
-    if ckpt is not None:
-        state = load_training_state(ckpt)
+    if state is not None:
         try:
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
