@@ -44,13 +44,17 @@ __all__ = [
     "DEFAULT_CAMERAS",
     "INSTRUCTIONS",
     "MAX_EPISODE_STEPS",
+    "PARAPHRASES",
+    "PHRASINGS",
     "AlohaEnv",
     "assets_dir",
     "canonical_task",
     "instruction_for",
     "make_env",
+    "paraphrases_for",
     "resolve_tasks",
     "sample_scene",
+    "training_phrasings_for",
 ]
 
 ENV_NAME = "aloha"
@@ -60,6 +64,37 @@ DEFAULT_CAMERAS = ["top"]
 INSTRUCTIONS = {
     "transfer_cube": "pick up the red cube with the right arm and hand it over to the left arm",
     "insertion": "pick up the red peg and the blue socket and insert the peg into the socket",
+}
+#: Training phrasings (the training instruction first; collection stores them in the dataset and
+#: training with instruction augmentation draws one per sample) and held-out paraphrases (never
+#: in training data; ``robodual eval --instructions heldout``), disjoint from each other.
+PHRASINGS = {
+    "transfer_cube": [
+        INSTRUCTIONS["transfer_cube"],
+        "grab the red cube with the right gripper and pass it to the left gripper",
+        "use the right arm to pick up the cube and give it to the left arm",
+        "transfer the red cube from the right hand to the left hand",
+        "lift the cube with the right arm, then hand it to the left arm",
+    ],
+    "insertion": [
+        INSTRUCTIONS["insertion"],
+        "grab the peg and the socket and put the peg into the socket",
+        "lift the red peg with one arm and the blue socket with the other, then push the peg in",
+        "pick up both the peg and the socket and slide the peg into the socket",
+        "insert the red peg into the blue socket in mid-air",
+    ],
+}
+PARAPHRASES = {
+    "transfer_cube": [
+        "pass the red block from the right arm to the left arm",
+        "hand the cube over from right to left",
+        "pick up the red box on the right and give it to the other arm",
+    ],
+    "insertion": [
+        "plug the red peg into the blue socket",
+        "take the socket in one hand and the peg in the other and fit them together",
+        "hold up the socket and stick the peg inside it",
+    ],
 }
 MAX_EPISODE_STEPS = {"transfer_cube": 400, "insertion": 400}
 MAX_REWARD = 4
@@ -124,6 +159,16 @@ def resolve_tasks(spec: str | list[str]) -> list[str]:
 
 def instruction_for(task: str) -> str:
     return INSTRUCTIONS[canonical_task(task)]
+
+
+def training_phrasings_for(task: str) -> list[str]:
+    """The task's training phrasings, its training instruction first."""
+    return list(PHRASINGS[canonical_task(task)])
+
+
+def paraphrases_for(task: str) -> list[str]:
+    """The task's held-out paraphrases (never used for training)."""
+    return list(PARAPHRASES[canonical_task(task)])
 
 
 def sample_scene(task: str, seed: int) -> np.ndarray:

@@ -9,6 +9,12 @@ instruction), ``per_task[task]`` with ``seeds`` (seed of each committed episode,
 ``episode_indices``, ``failed_seeds`` and ``next_seed`` (the first seed never tried), and
 ``max_seed_used`` over all tasks (evaluation can default to seeds above it).
 
+``meta/robodual_phrasings.json`` maps each task string (the instruction, as in
+``meta/tasks.parquet``) to its training phrasings, the instruction first
+(:func:`robodual.envs.instructions.training_phrasings`); it is written before a task's first
+episode, and an entry already in the file is kept.  Training with instruction augmentation draws
+one phrasing per sample (:meth:`robodual.data.LeRobotDataset.phrasings`).
+
 Consistency with the dataset under interruption: before an episode is committed its seed is
 recorded as ``pending``; after the writer's atomic commit the episode is moved to ``per_task``.
 On resume a pending entry is confirmed if the dataset holds its episode and dropped otherwise,
@@ -226,6 +232,7 @@ def collect(
             task_env = make_env(env, task, seed=int(entry["next_seed"]), cameras=cameras,
                                 image_size=image_size, **env_kwargs)
             meta["instructions"][task] = task_env.instruction
+            _register_phrasings(writer, env, task, task_env.instruction)
             try:
                 while stat["new_episodes"] < need and stat["attempts"] < cap:
                     seed = int(entry["next_seed"])
@@ -293,6 +300,23 @@ def collect(
         "env_steps": steps_total,
         "steps_per_s": round(steps_total / elapsed, 1) if elapsed > 0 else None,
     }
+
+
+def _register_phrasings(writer, env: str, task: str, instruction: str) -> None:
+    """Add ``instruction``'s training phrasings to meta/robodual_phrasings.json (before the task's
+    first episode). A task string the file already names keeps its entry (a user may edit it)."""
+    from robodual.data.lerobot.reader import PHRASINGS_META
+    from robodual.envs.instructions import training_phrasings
+
+    table = writer.read_extra(PHRASINGS_META) or {}
+    if instruction in table:
+        return
+    try:
+        found = training_phrasings(env, task)
+    except (ValueError, KeyError):
+        found = []
+    table[instruction] = list(dict.fromkeys([instruction, *found]))
+    writer.write_extra(PHRASINGS_META, table)
 
 
 def _instruction(env: str, task: str) -> str | None:

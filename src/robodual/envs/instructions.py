@@ -1,16 +1,34 @@
-"""Natural-language instructions for the 50 Meta-World v3 tasks.
+"""Natural-language instructions for the 50 Meta-World v3 tasks, and per-simulator access to them.
 
-Every task has one ``train`` instruction (the string stored as the LeRobot ``task`` of each
-collected frame and given to the policy during training) and at least three held-out
-``paraphrases`` that never appear in training data; the evaluation uses them to test how
-robust a language-conditioned policy is to rewording.
+Every task has
+
+* one ``train`` instruction: the string stored as the LeRobot ``task`` of each collected frame
+  (``meta/tasks.parquet``) and the one the policy is evaluated with by default;
+* ``phrasings``: the *training* phrasings, the ``train`` instruction first and then natural
+  rephrasings (other verbs, synonyms).  Collection stores them in the dataset
+  (``meta/robodual_phrasings.json``) and training with ``instruction_augmentation`` draws one per
+  sample;
+* at least three held-out ``paraphrases`` that never appear in training data (disjoint from the
+  phrasings, exact string, case-insensitive; tested); the evaluation uses them
+  (``robodual eval --instructions heldout``) to test how robust a language-conditioned policy is
+  to rewording.
 
 Task names are canonical (no ``-v3`` suffix); :func:`instruction_for` accepts both forms.
+:func:`training_phrasings` and :func:`heldout_phrasings` take the simulator too: Meta-World's
+come from this module, another simulator's from its module's ``training_phrasings_for`` /
+``paraphrases_for`` (ALOHA's live in :mod:`robodual.envs.aloha`).
 """
 
 from __future__ import annotations
 
-__all__ = ["INSTRUCTIONS", "instruction_for", "paraphrases_for"]
+__all__ = [
+    "INSTRUCTIONS",
+    "heldout_phrasings",
+    "instruction_for",
+    "paraphrases_for",
+    "training_phrasings",
+    "training_phrasings_for",
+]
 
 
 def _entry(train: str, *paraphrases: str) -> dict:
@@ -321,6 +339,115 @@ INSTRUCTIONS: dict[str, dict] = {
 }
 
 
+#: Training rephrasings of each task (the ``train`` instruction is prepended to make the
+#: task's ``phrasings``).  Written to be said by a person, and disjoint from the held-out
+#: ``paraphrases`` of every task.
+_PHRASINGS: dict[str, list[str]] = {
+    "assembly": ["grab the nut and put it onto the peg", "place the nut over the peg",
+                 "pick up the ring and drop it onto the peg", "fit the nut onto the peg"],
+    "basketball": ["put the basketball in the hoop", "pick up the ball and drop it into the hoop",
+                   "dunk the ball", "grab the basketball and dunk it through the basket"],
+    "bin-picking": ["move the cube from the left bin to the right bin",
+                    "pick the block out of the left bin and put it in the right one",
+                    "transfer the cube into the right bin", "grab the cube and drop it in the other bin"],
+    "box-close": ["close the box", "put the lid on the box", "pick up the lid and place it on the box",
+                  "shut the box with its lid"],
+    "button-press-topdown": ["press the button down", "push the button from the top", "press the top of the button",
+                             "press the button vertically"],
+    "button-press-topdown-wall": ["press the button behind the wall from above", "push the button behind the wall down",
+                                  "press the top of the button past the wall", "go over the wall and press the button down"],
+    "button-press": ["press the button", "push the button on the front of the box", "press the front button in",
+                     "push in the button on the box"],
+    "button-press-wall": ["push the button behind the wall", "press the button past the wall",
+                          "reach around the wall and press the button", "press in the button behind the small wall"],
+    "coffee-button": ["push the button on the coffee machine", "press the coffee maker button",
+                      "turn on the coffee machine with its button", "press the coffee button"],
+    "coffee-pull": ["pull the cup away from the coffee machine", "slide the mug away from the coffee maker",
+                    "pull the mug out from under the coffee machine", "drag the mug away from the machine"],
+    "coffee-push": ["push the cup under the coffee machine", "slide the mug under the coffee maker",
+                    "push the mug forward into the coffee machine", "move the mug under the spout"],
+    "dial-turn": ["rotate the dial", "turn the knob", "twist the dial", "turn the dial on the box"],
+    "disassemble": ["pick up the nut from the peg", "take the nut off the peg", "lift the nut off the peg",
+                    "pull the ring up off the peg"],
+    "door-close": ["shut the door", "push the door closed", "close the open door", "swing the door closed"],
+    "door-lock": ["lock the door", "turn the lock down", "rotate the door lock down to lock it",
+                  "push the lock knob down"],
+    "door-open": ["pull the door open", "open the door by its handle", "pull the door handle to open the door",
+                  "swing open the door"],
+    "door-unlock": ["unlock the door", "turn the lock to unlock the door", "rotate the door lock up",
+                    "turn the lock back up"],
+    "hand-insert": ["put the gripper into the hole", "insert the hand into the hole",
+                    "move the gripper down into the hole", "place the gripper in the hole in the table"],
+    "drawer-close": ["push the drawer closed", "push the drawer back in", "slide the drawer shut",
+                     "close the open drawer"],
+    "drawer-open": ["pull the drawer open", "pull out the drawer", "open the drawer by its handle",
+                    "slide the drawer out"],
+    "faucet-open": ["open the faucet", "turn on the faucet", "turn the tap on",
+                    "rotate the faucet handle to turn it on"],
+    "faucet-close": ["close the faucet", "turn off the faucet", "turn the tap off",
+                     "rotate the faucet handle to turn it off"],
+    "hammer": ["pick up the hammer and hit the nail", "hit the nail into the wall with the hammer",
+               "use the hammer to drive the nail into the wall", "hammer the nail into the wall"],
+    "handle-press-side": ["press the side handle down", "push the handle down from the side",
+                          "press down the handle on the side", "push down the side lever"],
+    "handle-press": ["push the handle down", "press the lever down", "push down the handle",
+                     "press the handle all the way down"],
+    "handle-pull-side": ["pull the side handle up", "lift the handle from the side", "pull up the handle on the side",
+                         "raise the side lever"],
+    "handle-pull": ["pull up the handle", "lift the handle", "pull the handle all the way up", "lift the handle up"],
+    "lever-pull": ["pull up the lever", "push the lever up", "lift the lever up", "swing the lever upward"],
+    "pick-place-wall": ["pick up the puck and put it at the goal behind the wall",
+                        "move the puck over the wall to the goal", "place the puck on the goal behind the wall",
+                        "grab the puck and put it down behind the wall at the goal"],
+    "pick-out-of-hole": ["pick up the puck from the hole", "lift the puck out of the hole",
+                         "grab the puck out of the hole", "remove the puck from the hole"],
+    "pick-place": ["pick up the puck and put it at the goal", "place the puck at the goal",
+                   "move the puck to the goal by picking it up", "grab the puck and set it down on the goal"],
+    "plate-slide": ["push the plate into the goal", "slide the plate forward into the goal",
+                    "move the plate into the goal", "slide the plate into the net"],
+    "plate-slide-side": ["push the plate sideways into the goal", "slide the plate into the goal from the side",
+                         "move the plate sideways into the goal", "slide the plate sideways into the net"],
+    "plate-slide-back": ["pull the plate back out of the goal", "slide the plate out of the goal toward you",
+                         "pull the plate out of the goal", "slide the plate back out of the net"],
+    "plate-slide-back-side": ["pull the plate sideways out of the goal", "slide the plate out of the goal to the side",
+                              "move the plate sideways out of the goal", "slide the plate sideways out of the net"],
+    "peg-insert-side": ["insert the peg into the hole sideways", "pick up the peg and put it into the hole",
+                        "push the peg sideways into the hole", "grab the peg and insert it into the side hole"],
+    "peg-unplug-side": ["pull the peg out of the hole", "unplug the peg", "pull the peg out sideways",
+                        "take the peg out of the hole"],
+    "soccer": ["push the ball into the goal", "push the soccer ball into the net", "move the soccer ball into the goal",
+               "shove the ball into the goal"],
+    "stick-push": ["use the stick to push the bottle to the goal", "pick up the stick and push the bottle with it",
+                   "grab the stick and push the bottle to the goal", "push the bottle to the goal with the stick"],
+    "stick-pull": ["use the stick to pull the bottle to the goal", "pick up the stick and pull the bottle with it",
+                   "grab the stick and pull the bottle to the goal", "pull the bottle to the goal with the stick"],
+    "push": ["push the puck to the target", "slide the puck to the goal", "push the puck over to the goal",
+             "move the puck to the goal by pushing it"],
+    "push-wall": ["push the puck past the wall to the goal", "slide the puck around the wall to the goal",
+                  "push the puck to the goal behind the wall", "push the puck around the wall to the target"],
+    "push-back": ["pull the puck back to the target", "drag the puck back to the goal",
+                  "pull the puck toward you to the goal", "slide the puck back to the goal"],
+    "reach": ["reach the goal", "move the gripper to the goal position", "reach for the target",
+              "move the hand to the goal"],
+    "reach-wall": ["reach the goal behind the wall", "move the gripper to the goal behind the wall",
+                   "reach over the wall to the goal", "move the hand past the wall to the goal position"],
+    "shelf-place": ["place the puck on the shelf", "pick up the puck and put it on the shelf",
+                    "set the puck down on the shelf", "grab the puck and place it on the shelf"],
+    "sweep-into": ["sweep the puck into the hole in the table", "push the puck into the hole",
+                   "slide the puck into the hole", "sweep the puck over into the hole"],
+    "sweep": ["push the puck off the table", "sweep the puck off the edge", "slide the puck off the table",
+              "sweep the puck over the edge of the table"],
+    "window-open": ["slide open the window", "push the window open", "open the sliding window",
+                    "slide the window to the side to open it"],
+    "window-close": ["slide the window shut", "push the window closed", "close the sliding window",
+                     "slide the window to the side to close it"],
+}
+
+for _task, _extra in _PHRASINGS.items():
+    INSTRUCTIONS[_task]["phrasings"] = [INSTRUCTIONS[_task]["train"], *_extra]
+del _task, _extra
+
+
 def _canonical(task: str) -> str:
     name = task.strip()
     if name.endswith("-v3"):
@@ -346,3 +473,38 @@ def instruction_for(task: str) -> str:
 def paraphrases_for(task: str) -> list[str]:
     """Held-out paraphrases of ``task``'s instruction (never used for training)."""
     return list(_lookup(task)["paraphrases"])
+
+
+def training_phrasings_for(task: str) -> list[str]:
+    """Training phrasings of Meta-World ``task``: its training instruction first, then rephrasings."""
+    return list(_lookup(task)["phrasings"])
+
+
+def training_phrasings(env: str, task: str) -> list[str]:
+    """The training phrasings of ``task`` of simulator ``env`` (the training instruction first).
+
+    A simulator module without ``training_phrasings_for`` gives ``[instruction_for(task)]``."""
+    if str(env).strip().lower() == "metaworld":
+        return training_phrasings_for(task)
+    from robodual.envs import env_module
+
+    mod = env_module(env)
+    fn = getattr(mod, "training_phrasings_for", None)
+    if fn is not None:
+        return list(fn(task))
+    train = getattr(mod, "instruction_for", None)
+    if train is None:
+        raise ValueError(f"env {env!r} defines no instructions")
+    return [train(task)]
+
+
+def heldout_phrasings(env: str, task: str) -> list[str]:
+    """The held-out paraphrases of ``task`` of simulator ``env`` (never in training data)."""
+    if str(env).strip().lower() == "metaworld":
+        return paraphrases_for(task)
+    from robodual.envs import env_module
+
+    fn = getattr(env_module(env), "paraphrases_for", None)
+    if fn is None:
+        raise ValueError(f"env {env!r} defines no held-out paraphrases")
+    return list(fn(task))

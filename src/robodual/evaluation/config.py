@@ -19,7 +19,13 @@ class EvalConfig:
         env: the simulator (metaworld, aloha).
         episodes: episodes per task.
         seeds: "A-B" or "A,B,C" (default: the seeds from 100000 on, which collection never uses).
-        instructions: JSON file {task: [instruction, ...]} (default: each task's training instruction).
+        instructions: "train" (each task's training instruction), "heldout" (its held-out
+            paraphrases), "phrasings" (its training phrasings), or a JSON file {task:
+            [instruction, ...]} ("./heldout" for a file of that name); episode i gets instruction
+            i mod their number, and eval_info.json reports success per instruction.
+        opposite: also run each shared-scene task's scene (drawer, door, window open/close) with
+            its opposite task's instructions (from --instructions) and report in eval_info.json
+            "opposite" how often the policy did the scene's task instead of what it was told.
         max_steps: steps per episode (default: the env's).
         videos: episodes per task to record.
         guidance_scale: override the policy's classifier-free guidance scale.
@@ -41,7 +47,8 @@ class EvalConfig:
     env: str = "metaworld"
     episodes: int = 10
     seeds: str | None = None
-    instructions: str | None = None
+    instructions: str = "train"
+    opposite: bool = False
     max_steps: int | None = None
     videos: int = 1
     guidance_scale: float | None = None
@@ -71,6 +78,10 @@ class EvalConfig:
         need(self.staleness_limit is None or self.staleness_limit > 0, "staleness_limit", "> 0 ticks")
         need(self.generalist_every is None or self.generalist_every > 0, "generalist_every", "> 0 ticks")
         need(self.threads is None or self.threads > 0, "threads", "> 0")
+        if self.instructions is None:  # configs written before the instruction sets
+            self.instructions = "train"
+        need(isinstance(self.instructions, str) and self.instructions.strip() != "", "instructions",
+             "train, heldout, phrasings or a JSON file")
 
     @property
     def dual_flags(self) -> dict:
@@ -82,13 +93,22 @@ def run_eval(cfg: EvalConfig) -> dict:
     """Load the policy, wrap a dual one in its runtime, evaluate; returns eval_info."""
     from ..envs import resolve_tasks
     from ..policies import from_pretrained
-    from .rollout import evaluate, load_instructions, parse_seeds
+    from .rollout import INSTRUCTION_SETS, evaluate, load_instructions, parse_seeds, write_eval_info
 
     if cfg.threads:
         import torch
 
         torch.set_num_threads(cfg.threads)
     tasks = resolve_tasks(cfg.env, cfg.tasks)
+    texts = load_instructions(cfg.instructions, tasks, cfg.env)
+    seeds = parse_seeds(cfg.seeds, cfg.episodes)
+    if cfg.opposite:
+        from .robustness import opposite_task, opposite_task_rate
+
+        scenes = [t for t in tasks if opposite_task(cfg.env, t) is not None]
+        if not scenes:
+            raise ValueError(f"--opposite: none of {tasks} shares its scene with an opposite task "
+                             "(drawer, door, window open/close)")
     policy = from_pretrained(cfg.policy, device=cfg.device)
     if cfg.guidance_scale is not None:
         policy.set_guidance_scale(cfg.guidance_scale)
@@ -108,11 +128,20 @@ def run_eval(cfg: EvalConfig) -> dict:
             policy, mode, control_hz=cfg.control_hz, staleness_limit=cfg.staleness_limit,
             generalist_every=cfg.generalist_every, generalist_latency_s=cfg.generalist_latency,
         ), mode)
-    return evaluate(
+    info = evaluate(
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
-        seeds=parse_seeds(cfg.seeds, cfg.episodes), instructions=load_instructions(cfg.instructions, tasks),
-        max_steps=cfg.max_steps, videos=cfg.videos,
+        seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,
+        extra={"instructions": cfg.instructions},
     )
+    if cfg.opposite:
+        # a file: its entries for the opposite tasks (those not in it: their training instruction)
+        spec = cfg.instructions if cfg.instructions in INSTRUCTION_SETS else texts
+        info["opposite"] = opposite_task_rate(
+            policy, env_name=cfg.env, tasks=scenes, episodes=cfg.episodes, seeds=seeds, instructions=spec,
+            max_steps=cfg.max_steps, progress=True,
+        )
+        write_eval_info(cfg.out, info)
+    return info
 
 
 __all__ = ["DEFAULT_EVAL_SEED_START", "EvalConfig", "run_eval"]

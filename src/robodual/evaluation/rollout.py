@@ -1,4 +1,11 @@
-"""Policy rollouts in simulation and the `eval_info.json` they produce (LeRobot's key names)."""
+"""Policy rollouts in simulation and the `eval_info.json` they produce (LeRobot's key names).
+
+eval_info.json: "per_episode" (task, seed, success, steps, sum_reward, instruction, video,
+held_ticks), "per_task" (pc_success, n_episodes, successes, ci95 = Wilson 95% interval [lo, hi] in
+percent, avg_sum_reward, avg_steps, video_paths, and "per_instruction": {instruction: {n,
+successes, pc_success, ci95}}), "overall" (pc_success, n_episodes, successes, ci95,
+avg_sum_reward, eval_s), "env", and, from `robodual eval`, "instructions" (the set or file used)
+and "opposite" (see `evaluation.robustness`)."""
 
 from __future__ import annotations
 
@@ -44,10 +51,55 @@ def parse_seeds(spec: str | None, n: int) -> list[int]:
         raise ValueError(f"--seeds must look like 'A-B' or 'A,B,C' with integers, got {spec!r}") from None
 
 
-def load_instructions(path: str | Path | None, tasks: list[str]) -> dict[str, list[str]]:
-    """A JSON map task -> list of instructions, used one per episode in turn."""
-    if path is None:
+#: `--instructions` values that name an instruction set instead of a file.
+INSTRUCTION_SETS = ("train", "heldout", "phrasings")
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval (95% by default) of a success rate of k in n, in percent; n = 0 gives
+    (0, 100)."""
+    k, n = int(k), int(n)
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson_interval: need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return 0.0, 100.0
+    p, z2 = k / n, z * z
+    denom = 1.0 + z2 / n
+    center = (p + z2 / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+    return 100.0 * max(0.0, center - half), 100.0 * min(1.0, center + half)
+
+
+def instruction_set(spec: str, env: str, task: str) -> list[str]:
+    """The instructions of one named set for `task`: "train" (the training instruction),
+    "heldout" (the held-out paraphrases) or "phrasings" (the training phrasings)."""
+    from ..envs.instructions import heldout_phrasings, training_phrasings
+
+    if spec == "train":
+        return training_phrasings(env, task)[:1]
+    if spec == "phrasings":
+        return training_phrasings(env, task)
+    if spec == "heldout":
+        texts = heldout_phrasings(env, task)
+        if not texts:
+            raise ValueError(f"--instructions heldout: {env} task {task!r} has no held-out paraphrases")
+        return texts
+    raise ValueError(f"--instructions: unknown instruction set {spec!r}; expected one of {INSTRUCTION_SETS} or a JSON file")
+
+
+def load_instructions(path: str | Path | None, tasks: list[str], env: str | None = None) -> dict[str, list[str]]:
+    """The instructions of each task, used one per episode in turn: episode i (seed i of the
+    seed list) gets instruction i mod m, so each of m instructions gets about episodes/m episodes.
+
+    `path`: None or "train" ({}: each task's training instruction, the env's), "heldout" (the
+    held-out paraphrases), "phrasings" (the training phrasings), or a JSON file {task:
+    [instruction, ...]} (a task it does not name keeps its training instruction)."""
+    if path is None or path == "train":
         return {}
+    if path in INSTRUCTION_SETS:
+        if env is None:
+            raise ValueError(f"--instructions {path}: the env is needed to look its instructions up")
+        return {task: instruction_set(str(path), env, task) for task in tasks}
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -117,10 +169,13 @@ def evaluate(
     max_steps: int | None = None,
     videos: int = 1,
     progress: bool = True,
+    extra: dict | None = None,
 ) -> dict:
     """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`.
 
-    A policy with a `summary()` (a runtime) adds its timing summary under "runtime"."""
+    Episode i of a task runs seed `seeds[i]` with instruction i mod len(instructions[task]) (the
+    env's training instruction for a task `instructions` does not name). A policy with a
+    `summary()` (a runtime) adds its timing summary under "runtime"; `extra` is added as is."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = seeds if seeds is not None else parse_seeds(None, episodes)
@@ -152,29 +207,57 @@ def evaluate(
     info["env"] = env_name
     if hasattr(policy, "summary"):
         info["runtime"] = policy.summary()
+    info.update(extra or {})
+    write_eval_info(out, info)
+    return info
+
+
+def write_eval_info(out: str | Path, info: dict) -> Path:
+    """Write `out/eval_info.json` atomically."""
+    out = Path(out)
     tmp = out / ".eval_info.json.tmp"
     tmp.write_text(json.dumps(info, indent=2))
     tmp.replace(out / "eval_info.json")
-    return info
+    return out / "eval_info.json"
+
+
+def success_stats(results: list[EpisodeResult]) -> dict:
+    """n, successes, pc_success and the Wilson 95% interval ci95 [lo, hi] (percent) of `results`."""
+    n, k = len(results), sum(bool(r.success) for r in results)
+    lo, hi = wilson_interval(k, n)
+    return {"n": n, "successes": k, "pc_success": 100.0 * k / n if n else 0.0, "ci95": [round(lo, 2), round(hi, 2)]}
+
+
+def per_instruction(results: list[EpisodeResult]) -> dict[str, dict]:
+    """success_stats of each instruction, in the order they were first used."""
+    return {text: success_stats([r for r in results if r.instruction == text])
+            for text in dict.fromkeys(r.instruction for r in results)}
 
 
 def summarize(results: list[EpisodeResult], eval_s: float) -> dict:
     per_task: dict[str, dict] = {}
     for task in dict.fromkeys(r.task for r in results):
         rs = [r for r in results if r.task == task]
+        st = success_stats(rs)
         per_task[task] = {
-            "pc_success": 100.0 * sum(r.success for r in rs) / len(rs),
+            "pc_success": st["pc_success"],
             "n_episodes": len(rs),
+            "successes": st["successes"],
+            "ci95": st["ci95"],
             "avg_sum_reward": float(np.mean([r.sum_reward for r in rs])),
             "avg_steps": float(np.mean([r.steps for r in rs])),
             "video_paths": [r.video for r in rs if r.video],
+            "per_instruction": per_instruction(rs),
         }
+    st = success_stats(results)
     return {
         "per_episode": [r.__dict__ for r in results],
         "per_task": per_task,
         "overall": {
-            "pc_success": 100.0 * sum(r.success for r in results) / max(1, len(results)),
+            "pc_success": st["pc_success"],
             "n_episodes": len(results),
+            "successes": st["successes"],
+            "ci95": st["ci95"],
             "avg_sum_reward": float(np.mean([r.sum_reward for r in results])) if results else 0.0,
             "eval_s": round(eval_s, 1),
         },

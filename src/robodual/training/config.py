@@ -49,6 +49,10 @@ class TrainConfig:
         keep_checkpoints: checkpoints kept (the oldest are removed).
         log_every: steps between log lines.
         random_shift: pixels of random-shift image augmentation (0: off); not in the paper.
+        instruction_augmentation: draw each sample's instruction uniformly from its task's phrasings
+            (the dataset's meta/robodual_phrasings.json; a dataset without it has one per task, and
+            then, as with this off, every sample gets its task string); for the specialist's text
+            condition and the generalist's prompt, not for a dual specialist's generalist outputs.
         cameras: the dataset cameras to use (None: all).
         image_size: model input size (None: the preset's for paper, the dataset's otherwise).
         logger: tensorboard, wandb or none.
@@ -73,6 +77,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     log_every: int = 25
     random_shift: int = 4
+    instruction_augmentation: bool = True
     cameras: list[str] | None = None
     image_size: int | None = None
     logger: str = "tensorboard"
@@ -94,6 +99,8 @@ class TrainConfig:
         _check(_is_num(self.grad_clip) and self.grad_clip > 0, "grad_clip", "a finite number > 0", self.grad_clip)
         _check(_is_num(self.ema_decay) and 0 <= self.ema_decay < 1, "ema_decay", "a number in [0, 1)", self.ema_decay)
         _check(_is_num(self.ema_power) and self.ema_power > 0, "ema_power", "a finite number > 0", self.ema_power)
+        _check(isinstance(self.instruction_augmentation, bool), "instruction_augmentation", "true or false",
+               self.instruction_augmentation)
         _check(self.logger in ("tensorboard", "wandb", "none"), "logger", "tensorboard, wandb or none", self.logger)
         _check(self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device)
         _check(self.mixed_precision in ("auto", "bf16", "no"), "mixed_precision", "auto, bf16 or no",

@@ -68,10 +68,21 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
     keys = [*image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
     sampler = ChunkSampler(ds.load_columns(keys), image_keys=image_keys, chunk_size=gcfg.chunk_size)
     tasks = list(ds.tasks)
+    # Instruction augmentation: each sample's prompt is drawn from its task's phrasings (one per
+    # task, the task string, for a dataset without meta/robodual_phrasings.json or with it off).
+    phrasings = [ds.phrasings()[t] for t in tasks] if tc.instruction_augmentation else [[t] for t in tasks]
+    n_phrasings = np.array([len(p) for p in phrasings], dtype=np.int64)
+    draw_phrasings = bool((n_phrasings > 1).any())
     aug_size = model.augment_size  # None: the backend takes raw camera images (its own processor)
 
     def make_batch(rng: np.random.Generator, gen: torch.Generator) -> dict:
         b = sampler.sample(tc.batch_size, rng)
+        ti = np.asarray(b["task_index"]).reshape(-1).astype(np.int64)
+        if draw_phrasings:  # after the sampler's draws: without phrasings the stream is today's
+            pick = rng.integers(0, n_phrasings[ti])
+            instructions = [phrasings[i][j] for i, j in zip(ti, pick)]
+        else:
+            instructions = [phrasings[i][0] for i in ti]
         if aug_size is None:
             images = {k: torch.as_tensor(b[k], device=device) for k in image_keys}
         else:
@@ -79,7 +90,7 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
                       for k in image_keys}
         return {
             "images": images,
-            "instructions": [tasks[int(i)] for i in b["task_index"]],
+            "instructions": instructions,
             "actions": policy.action_stats.normalize(torch.as_tensor(b["actions"], device=device)),
             "action_mask": torch.as_tensor(b["action_mask"], device=device),
         }

@@ -77,8 +77,17 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
         pcfg = build_policy_config(tc, ds, text_dim)
     torch.manual_seed(tc.seed)  # identical initial weights on every rank and every run
     policy = SpecialistPolicy(pcfg, stats).to(device)
+    tasks = list(ds.tasks)
+    # Instruction augmentation: each sample's instruction is drawn from its task's phrasings (one
+    # per task, the task string, for a dataset without meta/robodual_phrasings.json or with it off).
+    phrasings = [ds.phrasings()[t] for t in tasks] if tc.instruction_augmentation else [[t] for t in tasks]
+    n_phrasings = np.array([len(p) for p in phrasings], dtype=np.int64)
+    draw_phrasings = bool((n_phrasings > 1).any())
     if gsrc is None:
-        policy.text_latents(list(ds.tasks))  # encode every task once, before the first step
+        policy.text_latents(tasks)  # encode every task once, before the first step
+        others = list(dict.fromkeys(p for ps in phrasings for p in ps).keys() - set(tasks))
+        if others:
+            policy.text_latents(sorted(others))  # and the other phrasings (fills the encoder's cache)
 
     keys = [*pcfg.image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
     on_the_fly = gsrc is not None and gsrc.cache is None
@@ -87,12 +96,16 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
     columns = ds.load_columns(keys)
     sampler = ChunkSampler(columns, image_keys=pcfg.image_keys, chunk_size=pcfg.specialist.chunk_size)
     sensors = pcfg.specialist.sensors
-    tasks = list(ds.tasks)
 
     def make_batch(rng: np.random.Generator, gen: torch.Generator) -> dict:
         if gsrc is None:
             b = sampler.sample(tc.batch_size, rng)
-            cond = {"instructions": [tasks[int(i)] for i in b["task_index"]]}
+            ti = np.asarray(b["task_index"]).reshape(-1).astype(np.int64)
+            if draw_phrasings:  # after the sampler's draws: without phrasings the stream is today's
+                pick = rng.integers(0, n_phrasings[ti])
+                cond = {"instructions": [phrasings[i][j] for i, j in zip(ti, pick)]}
+            else:
+                cond = {"instructions": [phrasings[i][0] for i in ti]}
         else:
             # Latency-aware augmentation: the specialist sees frame s (uniform over the data) and
             # denoises the actions from s on, conditioned on the output of the generalist for

@@ -19,6 +19,9 @@ from .layout import DEFAULT_CHUNK_SIZE, STATS_PATH, read_committed_metadata, rea
 from .schema import IMAGE_DTYPES, INT_DEFAULT_KEYS, image_hwc
 from .video import VideoFileReader, match_frames
 
+#: meta/<name>.json holding each task's instruction phrasings (see :meth:`LeRobotDataset.phrasings`).
+PHRASINGS_META = "robodual_phrasings"
+
 
 class LeRobotDataset:
     """A LeRobot v3.0 dataset on local disk (written by LeRobot or by :class:`LeRobotDatasetWriter`).
@@ -97,6 +100,26 @@ class LeRobotDataset:
     def read_extra(self, name: str, default: Any = None) -> Any:
         """meta/<name>.json written by :meth:`LeRobotDatasetWriter.write_extra` (``default`` if absent)."""
         return read_extra(self.root, name, default)
+
+    def phrasings(self) -> dict[str, list[str]]:
+        """Each task's instruction phrasings, from meta/robodual_phrasings.json
+        (``{task string as in meta/tasks.parquet: [phrasing, ...]}``, written by ``collect`` or by
+        hand). A task the file does not name, or every task when there is no file, gets
+        ``[task]``; entries for tasks the dataset does not have are ignored; duplicates are dropped
+        (first occurrence kept). Training with instruction augmentation draws one per sample."""
+        raw = self.read_extra(PHRASINGS_META)
+        out = {task: [task] for task in self.tasks}
+        if raw is None:
+            return out
+        where = f"{self.root}/meta/{PHRASINGS_META}.json"
+        if not isinstance(raw, dict):
+            raise ValueError(f"{where}: expected a JSON object {{task: [phrasing, ...]}}, got {type(raw).__name__}")
+        for task, items in raw.items():
+            if not (isinstance(items, list) and items and all(isinstance(x, str) and x.strip() for x in items)):
+                raise ValueError(f"{where}: task {task!r} must map to a non-empty list of non-empty strings")
+            if task in out:
+                out[task] = list(dict.fromkeys(items))
+        return out
 
     def __len__(self) -> int:
         return self.num_frames
