@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -36,7 +37,14 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import torch
-from robodual_client import PolicyClient, PolicyConnectionClosed, PolicyFault, PolicyServerError, pack, unpack
+from robodual_client import (
+    PolicyClient,
+    PolicyConnectionClosed,
+    PolicyFault,
+    PolicyServerError,
+    pack,
+    unpack,
+)
 from websockets.sync.client import connect
 
 from robodual.policies.base import from_pretrained
@@ -74,6 +82,10 @@ def valid_obs(spec, rng) -> dict:
 
 
 # -- the fuzz --------------------------------------------------------------------------------------
+def pick(rng, options: list):
+    return options[int(rng.integers(len(options)))]
+
+
 def bad_array(rng) -> dict:
     choice = rng.integers(6)
     if choice == 0:
@@ -107,11 +119,11 @@ def fuzz_message(spec, rng) -> bytes | str:
     if kind == 4:
         return msgpack.packb({"type": int(rng.integers(100)), "obs": {}})
     if kind == 5:
-        return pack({"type": rng.choice(["dance", "HELLO", "", "obs\0", "reset "]).item()})
+        return pack({"type": pick(rng, ["dance", "HELLO", "", "obs\0", "reset "])})
     if kind == 6:
         return pack({"type": "hello", "token": TOKEN, "protocol": 1})
     if kind == 7:
-        return pack({"type": "obs", "obs": rng.choice([None, 1, "x"]).item()})
+        return pack({"type": "obs", "obs": pick(rng, [None, 1, "x"])})
     if kind == 8:
         obs.pop(cam)
         return pack({"type": "obs", "obs": obs})
@@ -119,14 +131,13 @@ def fuzz_message(spec, rng) -> bytes | str:
         obs[cam] = obs[cam].astype(np.float32)
         return pack({"type": "obs", "obs": obs})
     if kind == 10:
-        obs[cam] = np.zeros(tuple(int(x) for x in rng.choice([(0, 16, 3), (16, 0, 3), (1, 5000, 3), (16, 16, 4),
-                                                              (16, 16)])), np.uint8)
+        obs[cam] = np.zeros(pick(rng, [(0, 16, 3), (16, 0, 3), (1, 5000, 3), (16, 16, 4), (16, 16)]), np.uint8)
         return pack({"type": "obs", "obs": obs})
     if kind == 11:
-        obs[key] = np.full(len(obs[key]), rng.choice([np.nan, np.inf, -np.inf]), np.float32)
+        obs[key] = np.full(len(obs[key]), pick(rng, [np.nan, np.inf, -np.inf]), np.float32)
         return pack({"type": "obs", "obs": obs})
     if kind == 12:
-        v = rng.choice([1e20, 3e38, -3e38, 1e300, -1e300])
+        v = pick(rng, [1e20, 3e38, -3e38, 1e300, -1e300])
         obs[key] = np.full(len(obs[key]), v, np.float64 if abs(v) > 3.4e38 else np.float32)
         return pack({"type": "obs", "obs": obs})
     if kind == 13:
@@ -145,9 +156,9 @@ def fuzz_message(spec, rng) -> bytes | str:
     if kind == 17:
         return pack({"type": "obs", "obs": obs, "instruction": "x" * int(rng.integers(1001, 20_000))})
     if kind == 18:
-        return pack({"type": "obs", "obs": obs, "instruction": rng.choice([None, 5, "", "   "]).item()})
+        return pack({"type": "obs", "obs": obs, "instruction": pick(rng, [None, 5, "", "   "])})
     if kind == 19:
-        return pack({"type": "reset", "instruction": rng.choice([None, 1, "", "y" * 5000]).item()})
+        return pack({"type": "reset", "instruction": pick(rng, [None, 1, "", "y" * 5000])})
     if kind == 20:
         return pack({"type": "obs", "obs": {**obs, **{f"k{i}": np.zeros(2) for i in range(50)}}})
     deep = {"type": "obs"}
@@ -163,7 +174,7 @@ def bench_fuzz(policy_path, n: int, seed: int = 0) -> dict:
     t0 = time.monotonic()
 
     def session():
-        ws = connect(srv.url, open_timeout=10, max_size=None)
+        ws = connect(srv.url, open_timeout=10, max_size=None).__enter__()  # closed with ws.close()
         ws.send(pack({"type": "hello", "token": TOKEN, "protocol": 1}))
         spec = unpack(ws.recv(timeout=REPLY_TIMEOUT_S))["spec"]
         ws.send(pack({"type": "reset", "instruction": "push the block"}))
@@ -261,7 +272,7 @@ def bench_exhaustion(policy_path, flood: int, hello_timeout_s: float = 3.0) -> d
             s.settimeout(0.01)
             try:
                 closed_by_server += s.recv(1) == b""
-            except (TimeoutError, socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 pass
         accept_errors = len(re.findall(r"accept failed", (tmp / "err").read_text()))
         result = {
@@ -281,6 +292,9 @@ def bench_exhaustion(policy_path, flood: int, hello_timeout_s: float = 3.0) -> d
         except subprocess.TimeoutExpired:
             proc.kill()
             result["exit_code_on_sigterm"] = "hung"
+        out.close()
+        err.close()
+        shutil.rmtree(tmp, ignore_errors=True)
     return result
 
 

@@ -1,21 +1,42 @@
 """The policy server over loopback: a simulated robot loop, the token, malformed and wrongly
-shaped messages, and one session at a time."""
+shaped messages, one session at a time; and what no client can take from the robot (handle
+exhaustion, idle sessions, huge numbers and NaN, long instructions, empty images, token
+guessing, bad addresses)."""
 
 from __future__ import annotations
 
+import errno
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+import threading
 import time
 
 import msgpack
 import numpy as np
 import pytest
+import torch
 from helpers import CAM
-from robodual_client import (PolicyBusy, PolicyClient, PolicyConnectionClosed, PolicyFault, PolicyServerError,
-                             pack, unpack)
+from robodual_client import (
+    PolicyBusy,
+    PolicyClient,
+    PolicyConnectionClosed,
+    PolicyFault,
+    PolicyServerError,
+    pack,
+    unpack,
+)
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from robodual.cli.main import main as cli_main
+from robodual.policies import guard
 from robodual.policies.base import from_pretrained
 from robodual.runtime import make_runtime
-from robodual.server.server import PolicyServer, PolicyStepper
+from robodual.server.server import PolicyServer, PolicyStepper, ServerError
 
 
 def robot_obs(rng):
@@ -128,10 +149,6 @@ def test_stale_generalist_is_a_fault_reply(dual):
 def test_robodual_serve_with_the_generalist_in_a_worker_process(dual):
     """The CLI end to end: `robodual serve` as its own process, the dual runtime's generalist in a
     worker process beside it, a robot loop on the other end of the socket."""
-    import socket
-    import subprocess
-    import sys
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -161,9 +178,6 @@ def test_robodual_serve_with_the_generalist_in_a_worker_process(dual):
 
 
 def test_the_client_needs_neither_torch_nor_the_models():
-    import subprocess
-    import sys
-
     code = ("import sys; from robodual_client import PolicyClient; "
             "print(sorted(m for m in sys.modules if m in ('torch', 'transformers', 'diffusers')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
@@ -171,21 +185,6 @@ def test_the_client_needs_neither_torch_nor_the_models():
 
 
 # -- hardening: what no client can take from the robot -------------------------------------------
-import errno  # noqa: E402
-import math  # noqa: E402
-import os  # noqa: E402
-import re  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-
-import torch  # noqa: E402
-
-from robodual.cli.main import main as cli_main  # noqa: E402
-from robodual.policies import guard  # noqa: E402
-from robodual.server.server import ServerError  # noqa: E402
-
 STATE = "observation.state"
 
 
@@ -363,7 +362,7 @@ def test_a_connection_that_never_says_hello_is_closed(dual):
             r = unpack(ws.recv(timeout=10))
             assert r["type"] == "error" and "no valid hello within 0.5 s" in r["message"]
             assert time.monotonic() - t0 < 5
-            with pytest.raises(Exception):
+            with pytest.raises(ConnectionClosed):
                 ws.recv(timeout=5)
         assert srv.counts["hello_timeouts"] == 1
     finally:
@@ -401,7 +400,7 @@ def test_huge_finite_states_are_refused_and_never_give_nan(server):
     rng = np.random.default_rng(0)
     with PolicyClient(server.url, token="s3cret") as client:
         client.reset("push the block")
-        lo, hi = client.spec["state_range"]
+        _, hi = client.spec["state_range"]
         for name, state in HUGE_STATES.items():
             o = robot_obs(rng)
             o[STATE] = state

@@ -120,6 +120,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
                 runtime.channel.wait_ready(600)
         stepper = PolicyStepper(policy, runtime, state_margin=a.state_margin,
                                 max_instruction_chars=a.max_instruction_chars)
+        stepper.warm_up()  # the robot's first tick should not load the text encoder
         server = PolicyServer(stepper, host=a.host, token=token, sock=sock, hello_timeout_s=a.hello_timeout,
                               idle_timeout_s=a.idle_timeout or None, max_pending=a.max_pending,
                               insecure_no_token=a.insecure_no_token)
@@ -168,6 +169,15 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
     from ..quickstart import run_quickstart
 
     run_quickstart(a.out, threads=a.threads, fast=a.fast)
+
+
+def cmd_export(a: argparse.Namespace) -> None:
+    from ..policies.export import artefact_summary, export_checkpoint, read_instructions
+
+    instructions = read_instructions(a.instructions) if a.instructions else None
+    out = export_checkpoint(a.policy, a.out, format=a.format, instructions=instructions,
+                            latent_tokens=a.latent_tokens, exporter=a.exporter)
+    print(json.dumps(artefact_summary(out), indent=2))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -280,6 +290,19 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--generalist-only-steps", type=int, default=3)
     bd.add_argument("--json", action="store_true", help="one line of JSON")
     bd.set_defaults(fn=cmd_bench_dual)
+
+    ex = sub.add_parser("export", help="write a self-contained specialist artefact for deployment (ONNX)")
+    ex.add_argument("--policy", required=True, help="a specialist or dual training run or policy directory")
+    ex.add_argument("--out", required=True, help="the artefact directory (replaced atomically)")
+    ex.add_argument("--format", choices=["onnx"], default="onnx")
+    ex.add_argument("--instructions", default=None,
+                    help="specialist-only: a JSON list of the instructions whose text latents the artefact holds "
+                         "(default: the training dataset's tasks); others are refused at run time")
+    ex.add_argument("--latent-tokens", type=int, default=None,
+                    help="dual: the generalist latent length of the graph (default: measured from a tiny generalist)")
+    ex.add_argument("--exporter", choices=["dynamo", "torchscript"], default="dynamo",
+                    help="torch.onnx exporter (torchscript: the legacy tracer, faster to export)")
+    ex.set_defaults(fn=cmd_export)
     return p
 
 

@@ -117,6 +117,20 @@ class PolicyStepper:
         self.instruction = ""
         self.non_finite_actions = 0
 
+    def warm_up(self) -> None:
+        """One step on a synthetic observation, then a reset: what loads lazily (the text
+        encoder, the generalist worker's first output) loads now, not on the robot's first tick."""
+        obs = {k: np.zeros((self.image_size, self.image_size, 3), np.uint8) for k in self.spec["image_keys"]}
+        if self.spec["proprio_dim"] is not None:
+            rng = self.spec["state_range"]
+            mid = (np.asarray(rng[0]) + np.asarray(rng[1])) / 2 if rng else np.zeros(self.spec["proprio_dim"])
+            obs[self.state_key] = mid.astype(np.float32)
+        self.reset("warm up")
+        try:
+            self.step(self.validate(obs), "warm up")
+        finally:
+            self.reset("")
+
     def reset(self, instruction: str) -> None:
         self.instruction = instruction
         if self.runtime is not None:
@@ -401,16 +415,17 @@ class PolicyServer:
             self._last_accept_log = now
             log.warning("accept failed (%s; %d times so far): closing the oldest unauthenticated connection and "
                         "going on", e, self.counts["accept_errors"])
-        self._evict_oldest()
-        self._stop.wait(0.05)
+        # An evicted connection frees its descriptors as soon as its thread closes it: retry soon.
+        self._stop.wait(0.005 if self._evict_oldest() else 0.05)
 
-    def _evict_oldest(self) -> None:
+    def _evict_oldest(self) -> bool:
         with self._lock:
             if not self._pending:
-                return
+                return False
             old, _ = self._pending.popitem(last=False)
             self.counts["evicted"] += 1
         _hangup(old)
+        return True
 
     def _admit(self, conn: socket.socket, addr) -> None:
         evicted = []
@@ -501,7 +516,7 @@ class PolicyServer:
                 s.close()
             self._done.set()
 
-    def start(self) -> "PolicyServer":
+    def start(self) -> PolicyServer:
         """Bind and serve in a background thread (port 0 picks a free port; see `.port`)."""
         self._prepare()
 
@@ -516,14 +531,34 @@ class PolicyServer:
         return self
 
     def serve_forever(self) -> None:
-        """Serve in this thread until `shutdown()`. Raises ServerError if serving fails."""
+        """Serve in this thread until `shutdown()`. Raises ServerError if serving fails.
+
+        While it serves, threads that die of resource exhaustion (websockets' own per-connection
+        threads fail that way when file descriptors run out) are logged as one rate-limited
+        line instead of a traceback each (`threading.excepthook`, restored on return)."""
         self._prepare()
+        previous = threading.excepthook
+        threading.excepthook = self._thread_died
         try:
             self._run()
         except ServerError:
             raise
         except Exception as e:
             raise ServerError(f"the policy server stopped: {type(e).__name__}: {e}") from e
+        finally:
+            threading.excepthook = previous
+
+    def _thread_died(self, args) -> None:
+        e = args.exc_value
+        if isinstance(e, OSError) and e.errno in (errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOBUFS):
+            self._count("connection_thread_resource_errors")
+            now = time.monotonic()
+            if now - getattr(self, "_last_thread_log", 0.0) >= 5.0:
+                self._last_thread_log = now
+                log.warning("a connection failed for lack of resources (%s; %d so far); serving goes on", e,
+                            self.counts["connection_thread_resource_errors"])
+            return
+        threading.__excepthook__(args)
 
     def shutdown(self, timeout: float | None = 30.0) -> None:
         """Stop accepting, close every connection and return once serving has ended (at most
@@ -544,7 +579,7 @@ class PolicyServer:
     stop = shutdown
     close = shutdown
 
-    def __enter__(self) -> "PolicyServer":
+    def __enter__(self) -> PolicyServer:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -7,5 +7,5 @@ from .client import PolicyBusy, PolicyClient, PolicyConnectionClosed, PolicyFaul
 from .wire import PROTOCOL_VERSION, WireError, pack, unpack
 
 __version__ = "0.1.0"
-__all__ = ["PROTOCOL_VERSION", "PolicyBusy", "PolicyClient", "PolicyConnectionClosed", "PolicyFault", "PolicyServerError", "WireError",
-           "pack", "unpack"]
+__all__ = ["PROTOCOL_VERSION", "PolicyBusy", "PolicyClient", "PolicyConnectionClosed", "PolicyFault",
+           "PolicyServerError", "WireError", "pack", "unpack"]

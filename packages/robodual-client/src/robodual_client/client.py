@@ -96,7 +96,7 @@ class PolicyClient:
             self._closed = True
             self._connection.__exit__(None, None, None)
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:
