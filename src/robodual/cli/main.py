@@ -109,7 +109,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
         torch.set_num_threads(a.specialist_threads)
         policy = from_pretrained(a.policy, device=a.device)
-        if hasattr(policy, "generalist_path"):
+        if policy.kind == "dual":
             from ..runtime import make_runtime
 
             runtime = make_runtime(policy, a.runtime, staleness_limit=a.staleness_limit,
@@ -256,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="dual policies: the generalist in a worker process (default) or the blocking loop")
     sv.add_argument("--generalist-threads", type=int, default=1, help="torch threads of the generalist worker")
     sv.add_argument("--specialist-threads", type=int, default=1, help="torch threads of the control loop")
-    sv.add_argument("--staleness-limit", type=int, default=None, help="ticks (default 4 k_g)")
+    sv.add_argument("--staleness-limit", type=int, default=None, help="ticks (default: the checkpoint's latency_max, what training covered)")
     sv.add_argument("--hang-timeout", type=float, default=30.0, help="seconds before a silent worker is restarted")
     sv.add_argument("--standby", action="store_true",
                     help="keep a second generalist worker loaded to take over at once after a fault (2x memory)")

@@ -30,7 +30,7 @@ def check_instruction(text: object, max_chars: int = MAX_INSTRUCTION_CHARS) -> s
     if not isinstance(text, str):
         raise ValueError(f"instruction must be a string, got {type(text).__name__}")
     if len(text) > max_chars:
-        raise ValueError(f"instruction has {len(text)} characters; at most {max_chars} are accepted")
+        raise ValueError(f"the instruction is {len(text)} characters long; at most {max_chars} are accepted")
     return text
 
 

@@ -35,7 +35,8 @@ class EvalConfig:
         control_hz: dual policies: control rate of simulated time.
         generalist_latency: dual, simulated: a fixed generalist latency in seconds instead of the
             measured one (e.g. a 7B VLA's).
-        staleness_limit: dual: ticks after which a stale generalist makes the robot hold (default 4 k_g).
+        staleness_limit: dual: ticks after which a stale generalist makes the robot hold (default: the
+            checkpoint's latency_max, the oldest output training covered).
         generalist_every: dual, sync: ticks between generalist calls.
         device: torch device of the policy.
         threads: torch CPU threads.

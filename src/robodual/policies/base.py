@@ -21,11 +21,13 @@ class Policy(Protocol):
         (what a simulator should render).
     action_dim / proprio_dim: sizes of the action and of the state it reads (None: no state);
         state_key: the observation key of that state (None: none).
+    chunk_size: actions predicted per call (k_s for a specialist, k_g for a generalist alone).
     """
 
     kind: str
     image_keys: list[str]
     action_dim: int
+    chunk_size: int
     proprio_dim: int | None
     state_key: str | None
     image_size: int

@@ -67,6 +67,10 @@ class DualPolicy:
     def state_key(self) -> str:
         return self.specialist.state_key
 
+    @property
+    def chunk_size(self) -> int:
+        return self.specialist.chunk_size
+
     def set_guidance_scale(self, scale: float) -> None:
         self.specialist.set_guidance_scale(scale)
 

@@ -72,6 +72,10 @@ class GeneralistPolicy(PreTrainedPolicy):
         return None  # the generalist sees images and the instruction only
 
     @property
+    def chunk_size(self) -> int:
+        return int(self.config.chunk_size)
+
+    @property
     def state_key(self) -> str | None:
         return None
 

@@ -23,12 +23,13 @@ from typing import Any
 
 import numpy as np
 
+from ..common.text import MAX_INSTRUCTION_CHARS  # noqa: F401  (the one cap, re-exported)
+from ..common.text import check_instruction as _check_text
+
 #: k of the state rule (see the module docstring).
 DEFAULT_STATE_MARGIN = 1.0
 #: The largest image side accepted (the models resize to their own size; this bounds the work).
 MAX_IMAGE_SIDE = 4096
-#: The longest instruction accepted, in characters.
-MAX_INSTRUCTION_CHARS = 1000
 
 _F32_MAX = float(np.finfo(np.float32).max)
 
@@ -150,12 +151,10 @@ def check_observation(policy, obs: Any, *, state_margin: float = DEFAULT_STATE_M
 
 
 def check_instruction(instruction: Any, max_chars: int = MAX_INSTRUCTION_CHARS) -> str:
-    """A non-empty string of at most `max_chars` characters."""
+    """A non-empty string of at most `max_chars` characters (the text encoder's own cap)."""
     if not isinstance(instruction, str) or not instruction.strip():
         raise ValueError("the instruction must be a non-empty string")
-    if len(instruction) > max_chars:
-        raise ValueError(f"the instruction is {len(instruction)} characters long; at most {max_chars} are accepted")
-    return instruction
+    return _check_text(instruction, max_chars)
 
 
 def check_action(action: Any) -> np.ndarray:

@@ -147,6 +147,10 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         return self.config.specialist.proprio_dim
 
     @property
+    def chunk_size(self) -> int:
+        return int(self.config.specialist.chunk_size)
+
+    @property
     def state_key(self) -> str:
         return self.config.state_key
 

@@ -97,18 +97,17 @@ class PolicyStepper:
         self.state_margin, self.max_instruction_chars = float(state_margin), int(max_instruction_chars)
         self.max_image_side = int(max_image_side)
         self.state_key = guard.state_key(policy) or "observation.state"
-        cfg = getattr(getattr(policy, "specialist", policy), "config", None)
         self.image_size = int(policy.image_size)
         bounds = guard.state_bounds(policy, self.state_margin)
         self.spec = {
-            "policy_type": "dual" if runtime is not None else type(policy).__name__,
+            "policy_type": policy.kind,
             "action_dim": int(policy.action_dim),
             "state_key": self.state_key,
             "proprio_dim": None if policy.proprio_dim is None else int(policy.proprio_dim),
             "image_keys": list(policy.image_keys),
             "image_size": self.image_size,
             "k_g": getattr(policy, "k_g", None),
-            "chunk_size": int(cfg.specialist.chunk_size) if hasattr(cfg, "specialist") else None,
+            "chunk_size": int(policy.chunk_size),
             # what validation accepts (see robodual.policies.guard)
             "state_range": None if bounds is None else [bounds[0].tolist(), bounds[1].tolist()],
             "max_image_side": self.max_image_side,
