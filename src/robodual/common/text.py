@@ -81,7 +81,8 @@ class TextEmbedder:
             ).to(self.device)
             states = self.model(**tok).last_hidden_state
             for i, t in enumerate(missing):
-                found[t] = (states[i].cpu(), tok["attention_mask"][i].bool().cpu())
+                # clones: a view would keep the whole batch's storage alive as long as one entry is cached
+                found[t] = (states[i].cpu().clone(), tok["attention_mask"][i].bool().cpu().clone())
             with self._lock:
                 for t in missing:
                     self._cache[t] = found[t]
