@@ -22,7 +22,6 @@ import torch
 
 from .. import __version__
 from ..atomic import atomic_directory
-from ..common.weights import load_weights, save_weights  # noqa: F401  (re-exported)
 from ..data.stats import NormStats
 
 CONFIG_NAME = "config.json"
