@@ -157,7 +157,7 @@ def test_float16_storage(dataset, tmp_path):
     out = tmp_path / "c16"
     summary = cache_generalist(FakeGeneralist(), "fake-0", dataset, out, batch_size=8, shard_frames=16,
                                progress=False)
-    assert summary["latents_dtype"] == "float16" and summary["computed_frames"] == 36
+    assert summary["latents_dtype"] == "float16" and summary["computed_records"] == 36
     ref = reference(dataset, FakeGeneralist())
     got = GeneralistCache(out).get(np.arange(36), latents_dtype=torch.float32)
     assert got.latents.dtype == torch.float32
@@ -197,7 +197,7 @@ def test_interrupted_run_resumes_identically(dataset, full_cache, tmp_path):
 
     gen = FakeGeneralist()
     summary = cache_generalist(gen, "fake-0", dataset, out, batch_size=4, shard_frames=8, progress=False)
-    assert (summary["skipped_frames"], summary["computed_frames"]) == (16, 20)
+    assert (summary["skipped_records"], summary["computed_records"]) == (16, 20)
     assert gen.frames == 20 and gen.calls == 5  # only the missing frames were run
     assert not (out / ".shard-00003.safetensors.123.abc.tmp").exists()
 
@@ -222,7 +222,7 @@ def test_interrupted_run_resumes_identically(dataset, full_cache, tmp_path):
     idle = FakeGeneralist()
     mtime = (out / INFO_NAME).stat().st_mtime_ns
     s = cache_generalist(idle, "fake-0", dataset, out, batch_size=4, shard_frames=8, progress=False)
-    assert idle.calls == 0 and s["computed_frames"] == 0 and s["skipped_frames"] == 36
+    assert idle.calls == 0 and s["computed_records"] == 0 and s["skipped_records"] == 36
     assert (out / INFO_NAME).stat().st_mtime_ns == mtime
     # resume=False recomputes it
     again = FakeGeneralist()

@@ -3,11 +3,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
 from helpers import write_synthetic_dataset
+from robodual.data import LeRobotDataset
 from robodual.policies import from_pretrained
 from robodual.training import train_specialist as ts
 from robodual.training.checkpoint import latest_checkpoint
@@ -109,6 +111,12 @@ def test_two_process_ddp_ends_with_identical_weights(dataset, tmp_path):
         torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=k)
     # and training did move the weights away from the zero-initialised output layer
     assert w0["action_out.weight"].abs().sum() > 0
+    # each rank drew its frames from its own half of the dataset, read from one frame store
+    n = LeRobotDataset(dataset).num_frames
+    f0, f1 = np.load(dump / "rank0_frames.npy"), np.load(dump / "rank1_frames.npy")
+    assert f0.size == f1.size == 12 and f0.max() < n // 2 <= f1.min() and f1.max() < n
+    stores = list((Path(dataset) / ".robodual").glob("frames-*"))
+    assert len(stores) == 1 and [p.name for p in stores[0].glob("*.json")] == ["observation.images.cam.json"]
 
 
 def test_bad_inputs_give_clear_errors(dataset, tmp_path):

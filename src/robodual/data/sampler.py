@@ -1,7 +1,13 @@
-"""Random batches of (observation, future action chunk) from an in-memory dataset.
+"""Random batches of (observation, future action chunk) from a dataset's columns.
 
 Batches are gathered with vectorised numpy indexing rather than per-item collation: on a
 2-core machine this is the difference between data loading and training being the bottleneck.
+Image columns may be in-memory arrays or :class:`robodual.data.frame_store.FrameColumn` (read from
+disk frame by frame); both give the same arrays.
+
+Under torchrun each rank draws from its own contiguous shard of the frames
+(:func:`shard_range`): the global batch is a stratified draw over the whole dataset, and each
+rank reads (and keeps in the page cache) only its share of a frame store.
 """
 
 from __future__ import annotations
@@ -9,10 +15,23 @@ from __future__ import annotations
 import numpy as np
 
 
+def shard_range(num_frames: int, rank: int = 0, world_size: int = 1) -> tuple[int, int]:
+    """The frames [lo, hi) that ``rank`` of ``world_size`` samples from: contiguous, disjoint, covering
+    every frame, sizes differing by at most one (a single process gets all of them)."""
+    if not (0 <= rank < world_size):
+        raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+    if num_frames < world_size:
+        raise ValueError(f"the dataset has {num_frames} frames, fewer than the {world_size} processes training on it")
+    return rank * num_frames // world_size, (rank + 1) * num_frames // world_size
+
+
 class ChunkSampler:
     """Frame t -> its observation and the actions t .. t + chunk_size - 1 of the same episode.
 
     Steps past the episode's end repeat its last action and are marked False in `action_mask`.
+    `rank`/`world_size`: :meth:`draw` and :meth:`sample` pick frames from this rank's shard only
+    (:func:`shard_range`); :meth:`gather` takes any frame. With one process the draws are exactly
+    ``rng.integers(0, num_frames, size)``.
     """
 
     def __init__(
@@ -23,6 +42,8 @@ class ChunkSampler:
         state_key: str = "observation.state",
         action_key: str = "action",
         chunk_size: int = 8,
+        rank: int = 0,
+        world_size: int = 1,
     ):
         for key in [*image_keys, state_key, action_key, "episode_index", "task_index"]:
             if key not in columns:
@@ -42,6 +63,7 @@ class ChunkSampler:
         lengths = bounds - starts
         self.episode_end = np.repeat(bounds, lengths)
         self.episode_start = np.repeat(starts, lengths)  # each frame's episode's first frame
+        self.shard = shard_range(self.num_frames, rank, world_size)
 
     def __len__(self) -> int:
         return self.num_frames
@@ -63,5 +85,11 @@ class ChunkSampler:
             out[k] = self.columns[k][idx]
         return out
 
+    def draw(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """``batch_size`` frames drawn uniformly (with replacement) from this rank's shard."""
+        lo, hi = self.shard
+        idx = rng.integers(0, hi - lo, size=batch_size)
+        return idx + lo if lo else idx
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        return self.gather(rng.integers(0, self.num_frames, size=batch_size))
+        return self.gather(self.draw(batch_size, rng))

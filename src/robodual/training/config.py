@@ -52,8 +52,14 @@ class TrainConfig:
         instruction_augmentation: draw each sample's instruction uniformly from its task's phrasings
             (the dataset's meta/robodual_phrasings.json; a dataset without it has one per task, and
             then, as with this off, every sample gets its task string); for the specialist's text
-            condition and the generalist's prompt, not for a dual specialist's generalist outputs.
+            condition and the generalist's prompt; a dual specialist gets the generalist's outputs
+            for the drawn phrasing (from a cache made with --phrasings all, or on the fly).
         cameras: the dataset cameras to use (None: all).
+        frame_store: where training reads camera frames from: "disk" (decoded once into a raw
+            frame store beside the dataset, reused while the dataset is unchanged; a batch reads
+            only its frames, so memory does not grow with the dataset) or "memory" (every frame
+            decoded into RAM at start). Both give identical batches.
+        frame_store_dir: where the disk frame store lives (None: <dataset>/.robodual).
         image_size: model input size (None: the preset's for paper, the dataset's otherwise).
         logger: tensorboard, wandb or none.
         device: auto, cpu or cuda.
@@ -79,6 +85,8 @@ class TrainConfig:
     random_shift: int = 4
     instruction_augmentation: bool = True
     cameras: list[str] | None = None
+    frame_store: str = "disk"
+    frame_store_dir: str | None = None
     image_size: int | None = None
     logger: str = "tensorboard"
     device: str = "auto"
@@ -101,6 +109,9 @@ class TrainConfig:
         _check(_is_num(self.ema_power) and self.ema_power > 0, "ema_power", "a finite number > 0", self.ema_power)
         _check(isinstance(self.instruction_augmentation, bool), "instruction_augmentation", "true or false",
                self.instruction_augmentation)
+        _check(self.frame_store in ("disk", "memory"), "frame_store", "disk or memory", self.frame_store)
+        _check(self.frame_store_dir is None or (isinstance(self.frame_store_dir, str) and self.frame_store_dir),
+               "frame_store_dir", "a directory path", self.frame_store_dir)
         _check(self.logger in ("tensorboard", "wandb", "none"), "logger", "tensorboard, wandb or none", self.logger)
         _check(self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device)
         _check(self.mixed_precision in ("auto", "bf16", "no"), "mixed_precision", "auto, bf16 or no",

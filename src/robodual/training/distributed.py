@@ -47,6 +47,13 @@ def init_distributed(device: str = "auto") -> DistInfo:
     return DistInfo(rank=rank, world_size=world, local_rank=local, device=dev)
 
 
+def rank_and_world() -> tuple[int, int]:
+    """(rank, world size) of this process: the process group's once initialised, else (0, 1)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 def cleanup() -> None:
     if dist.is_initialized():
         dist.destroy_process_group()

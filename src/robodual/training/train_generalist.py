@@ -21,7 +21,8 @@ from ..generalist.configuration import CONFIG_CLASSES, GeneralistConfig
 from ..policies.generalist_policy import GeneralistPolicy
 from .augment import random_shift
 from .config import GeneralistTrainConfig
-from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats
+from .distributed import rank_and_world
+from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats, training_columns
 from .loop import TrainTask, run_training
 
 
@@ -66,7 +67,9 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
 
     image_keys = gcfg.image_keys
     keys = [*image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
-    sampler = ChunkSampler(ds.load_columns(keys), image_keys=image_keys, chunk_size=gcfg.chunk_size)
+    rank, world = rank_and_world()
+    sampler = ChunkSampler(training_columns(ds, keys, tc), image_keys=image_keys, chunk_size=gcfg.chunk_size,
+                           rank=rank, world_size=world)  # frames on disk or in memory (tc.frame_store)
     tasks = list(ds.tasks)
     # Instruction augmentation: each sample's prompt is drawn from its task's phrasings (one per
     # task, the task string, for a dataset without meta/robodual_phrasings.json or with it off).

@@ -17,8 +17,9 @@ from ..policies.specialist_policy import GENERALIST_ACTION_STATS, SpecialistPoli
 from ..specialist.configuration import preset
 from .augment import random_shift
 from .config import SpecialistTrainConfig
+from .distributed import rank_and_world
 from .generalist_source import GeneralistSource
-from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats
+from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats, training_columns
 from .loop import TrainTask, run_training
 
 def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim: int) -> SpecialistPolicyConfig:
@@ -60,7 +61,8 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
     stats = dataset_stats(ds, (STATE_KEY, ACTION_KEY))
     # Dual system: condition on the generalist's outputs (cache or on the fly); otherwise on a
     # text embedding of the instruction.
-    gsrc = GeneralistSource(tc.generalist, ds, device, tc.cache) if tc.generalist else None
+    gsrc = GeneralistSource(tc.generalist, ds, device, tc.cache,
+                            instruction_augmentation=tc.instruction_augmentation) if tc.generalist else None
     latency_max = None
     if gsrc:
         pcfg = build_policy_config(tc, ds, gsrc.latent_dim)
@@ -93,8 +95,10 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
     on_the_fly = gsrc is not None and gsrc.cache is None
     if on_the_fly:
         keys += [k for k in gsrc.image_keys if k not in keys]
-    columns = ds.load_columns(keys)
-    sampler = ChunkSampler(columns, image_keys=pcfg.image_keys, chunk_size=pcfg.specialist.chunk_size)
+    columns = training_columns(ds, keys, tc)  # frames on disk or in memory (tc.frame_store)
+    rank, world = rank_and_world()
+    sampler = ChunkSampler(columns, image_keys=pcfg.image_keys, chunk_size=pcfg.specialist.chunk_size,
+                           rank=rank, world_size=world)
     sensors = pcfg.specialist.sensors
 
     def make_batch(rng: np.random.Generator, gen: torch.Generator) -> dict:
@@ -109,11 +113,12 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
         else:
             # Latency-aware augmentation: the specialist sees frame s (uniform over the data) and
             # denoises the actions from s on, conditioned on the output of the generalist for
-            # frame t = s - tau through the shifted window.
-            s = rng.integers(0, sampler.num_frames, size=tc.batch_size)
+            # frame t = s - tau through the shifted window; with instruction augmentation, for a
+            # phrasing of t's task drawn per sample (after the other draws).
+            s = sampler.draw(tc.batch_size, rng)  # this rank's shard
             t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
             b = sampler.gather(s)
-            cond = {"generalist": gsrc.outputs(t, columns), "age": torch.as_tensor(tau, device=device)}
+            cond = {"generalist": gsrc.outputs(t, columns, rng), "age": torch.as_tensor(tau, device=device)}
         return {
             "state": torch.as_tensor(b["state"], device=device),
             "actions": torch.as_tensor(b["actions"], device=device),

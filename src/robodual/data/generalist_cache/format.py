@@ -2,8 +2,15 @@
 
 File names (``cache_info.json``, ``shard-NNNNN.safetensors``), the format name and version, the
 tensors and latent dtypes a shard holds, reading and checking cache_info.json (:func:`load_info`),
-and what identifies the dataset a cache was made for (:func:`dataset_fingerprint`, its episode
-table, and how two fingerprints differ).
+what identifies the dataset a cache was made for (:func:`dataset_fingerprint`, its episode
+table, and how two fingerprints differ), and which instruction phrasings it holds records for
+(:func:`cache_phrasings`, :func:`phrasings_hash`).
+
+Records: a cache holds ``records_per_frame`` (V) records per frame, record ``frame * V + slot``
+being the generalist's output for the frame with the ``slot``-th phrasing of its task
+(``phrasings[task][slot % len(phrasings[task])]``; slot 0 is always the task string). A cache made
+for the task strings only has V = 1, and then a record is a frame, as in format version 1 (which
+had no phrasings and still loads).
 """
 
 from __future__ import annotations
@@ -20,7 +27,11 @@ import numpy as np
 from ...atomic import json_default
 
 CACHE_FORMAT = "robodual-generalist-cache"
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2
+#: Format versions this robodual reads (1: one record per frame, for the task string).
+READABLE_VERSIONS = (1, 2)
+#: ``--phrasings`` modes: every training phrasing of each task, or the task string only.
+PHRASINGS_MODES = ("all", "task")
 INFO_NAME = "cache_info.json"
 SHARD_PATTERN = "shard-{:05d}.safetensors"
 SHARD_RE = re.compile(r"shard-\d{5,}\.safetensors$")
@@ -108,9 +119,39 @@ def load_info(path: Path) -> dict:
         raise ValueError(f"generalist cache {info_path} is not valid JSON: {e}") from None
     if not isinstance(info, dict) or info.get("format") != CACHE_FORMAT:
         raise ValueError(f"{info_path} is not a robodual generalist cache (format {info.get('format')!r})")
-    if info.get("format_version") != CACHE_FORMAT_VERSION:
+    if info.get("format_version") not in READABLE_VERSIONS:
         raise ValueError(
             f"generalist cache {path} has format version {info.get('format_version')!r}; this robodual "
-            f"reads version {CACHE_FORMAT_VERSION}: recompute it (delete the folder and run the caching again)"
+            f"reads versions {list(READABLE_VERSIONS)}: recompute it (delete the folder and run the caching again)"
         )
+    if info["format_version"] == 1:  # one record per frame, for the task string
+        info.setdefault("records_per_frame", 1)
+        info.setdefault("phrasings", None)
+        info.setdefault("phrasings_hash", None)
+        info.setdefault("total_records", info.get("total_frames"))
     return info
+
+
+def cache_phrasings(dataset, mode: str) -> dict[str, list[str]]:
+    """The phrasings a cache holds records for, per task string (in ``dataset.tasks`` order).
+
+    ``mode`` "task": the task string only; "all": the task string first, then the task's other
+    training phrasings (``dataset.phrasings()``, meta/robodual_phrasings.json) in their order.
+    """
+    if mode not in PHRASINGS_MODES:
+        raise ValueError(f"phrasings must be one of {list(PHRASINGS_MODES)}, got {mode!r}")
+    ds = open_dataset(dataset)
+    if mode == "task":
+        return {t: [t] for t in ds.tasks}
+    table = ds.phrasings()
+    return {t: [t, *(p for p in table[t] if p != t)] for t in ds.tasks}
+
+
+def phrasings_hash(phrasings: dict[str, list[str]]) -> str:
+    """What identifies a cache's phrasings (task strings, their phrasings and order)."""
+    return _sha256(canonical_json(phrasings))
+
+
+def records_per_frame(phrasings: dict[str, list[str]]) -> int:
+    """V: the most phrasings of any task (records per frame of a cache holding ``phrasings``)."""
+    return max((len(p) for p in phrasings.values()), default=1)

@@ -72,12 +72,13 @@ class GeneralistCache:
     ``get(indices)`` -> :class:`GeneralistOutput` with actions (B, k_g, A) float32, latents
     (B, max_latents, D) in the stored dtype (or ``latents_dtype``) and latents_mask (B, max_latents)
     bool; ``trim=True`` drops trailing columns that are padding in every row of the batch.
-    ``get_numpy`` returns the same as numpy arrays (plus ``index``). Shards are memory-mapped on
-    first use (the OS page cache holds them; nothing is loaded up front) and the reader pickles
-    without its maps, so DataLoader workers reopen their own.
+    ``slots`` (B,) picks each frame's phrasing slot (default 0, the task string; see
+    :meth:`slot_table`). ``get_numpy`` returns the same as numpy arrays (plus ``index``, the record
+    indices). Shards are memory-mapped on first use (the OS page cache holds them; nothing is
+    loaded up front) and the reader pickles without its maps, so DataLoader workers reopen their own.
 
-    ``check(generalist_fingerprint, dataset)`` raises ValueError unless the cache is complete and was
-    made by that generalist for that dataset.
+    ``check(generalist_fingerprint, dataset, phrasings=None)`` raises ValueError unless the cache is
+    complete and was made by that generalist for that dataset (and holds records for ``phrasings``).
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -99,17 +100,37 @@ class GeneralistCache:
 
     # -- description -----------------------------------------------------------------------------
     @property
-    def num_frames(self) -> int:
-        """Frames present (all of the dataset's once complete)."""
+    def num_records(self) -> int:
+        """Records present (all of them, ``total_records``, once complete)."""
         return int(self._stops[-1]) if len(self._stops) else 0
+
+    @property
+    def num_frames(self) -> int:
+        """Frames whose every record is present (all of the dataset's once complete)."""
+        return self.num_records // self.records_per_frame
 
     @property
     def total_frames(self) -> int:
         return int(self.info["total_frames"])
 
     @property
+    def records_per_frame(self) -> int:
+        """V: records per frame (1 for a cache of the task strings only)."""
+        return int(self.info["records_per_frame"])
+
+    @property
+    def total_records(self) -> int:
+        return int(self.info["total_records"])
+
+    @property
+    def phrasings(self) -> dict[str, list[str]] | None:
+        """{task: [phrasing, ...]} the records were computed for, the task string first (None: a
+        format-1 cache, task strings only)."""
+        return self.info["phrasings"]
+
+    @property
     def complete(self) -> bool:
-        return bool(self.info["complete"]) and self.num_frames == self.total_frames
+        return bool(self.info["complete"]) and self.num_records == self.total_records
 
     @property
     def generalist_fingerprint(self) -> str:
@@ -140,12 +161,14 @@ class GeneralistCache:
 
     def __repr__(self) -> str:
         return (f"GeneralistCache({str(self.path)!r}, frames={self.num_frames}/{self.total_frames}, "
+                f"records/frame={self.records_per_frame}, "
                 f"k_g={self.info['k_g']}, A={self.info['action_dim']}, L<={self.max_latents}, "
                 f"D={self.info['latent_dim']}, {self.latents_dtype}, complete={self.complete})")
 
     # -- validation ------------------------------------------------------------------------------
-    def check(self, generalist_fingerprint: str, dataset) -> None:
-        """Raise ValueError unless complete and made by ``generalist_fingerprint`` for ``dataset``."""
+    def check(self, generalist_fingerprint: str, dataset, phrasings: dict[str, list[str]] | None = None) -> None:
+        """Raise ValueError unless complete and made by ``generalist_fingerprint`` for ``dataset``,
+        and (``phrasings``: {task: [phrasing, ...]}) holding a record for each of those phrasings."""
         if self.generalist_fingerprint != generalist_fingerprint:
             raise ValueError(
                 f"generalist cache {self.path} was made by another generalist (fingerprint "
@@ -161,9 +184,28 @@ class GeneralistCache:
             )
         if not self.complete:
             raise ValueError(
-                f"generalist cache {self.path} is incomplete ({self.num_frames} of {self.total_frames} "
-                "frames); run cache_generalist again to resume it"
+                f"generalist cache {self.path} is incomplete ({self.num_records} of {self.total_records} "
+                "records); run cache_generalist again to resume it"
             )
+        if phrasings is not None:
+            self.slot_table(phrasings)
+
+    def slot_table(self, phrasings: dict[str, list[str]]) -> dict[str, list[int]]:
+        """Each task's phrasings -> their slots in this cache; ValueError if one has no record."""
+        held = self.phrasings or {t: [t] for t in phrasings}
+        out, missing = {}, []
+        for task, texts in phrasings.items():
+            have = {p: j for j, p in enumerate(held.get(task, []))}
+            missing += [(task, p) for p in texts if p not in have]
+            out[task] = [have.get(p, -1) for p in texts]
+        if missing:
+            task, p = missing[0]
+            raise ValueError(
+                f"generalist cache {self.path} was made for other phrasings: it has no record for {p!r} "
+                f"(task {task!r}; {len(missing)} phrasings missing); recompute it with --phrasings all "
+                "for the dataset's current phrasings"
+            )
+        return out
 
     # -- lookup ----------------------------------------------------------------------------------
     def global_index(self, episode_index, frame_index) -> np.ndarray:
@@ -189,13 +231,21 @@ class GeneralistCache:
                 raise ValueError(f"generalist cache shard {s.path} does not match {INFO_NAME}")
         return s
 
-    def get_numpy(self, indices, *, trim: bool = False) -> dict[str, np.ndarray]:
-        """Like :meth:`get`, as numpy arrays: actions, latents, latents_mask, index."""
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        B = idx.shape[0]
-        if B and (idx.min() < 0 or idx.max() >= self.num_frames):
-            bad = idx[(idx < 0) | (idx >= self.num_frames)]
+    def get_numpy(self, indices, *, slots=None, trim: bool = False) -> dict[str, np.ndarray]:
+        """Like :meth:`get`, as numpy arrays: actions, latents, latents_mask, index (record indices)."""
+        frames = np.asarray(indices, dtype=np.int64).reshape(-1)
+        B = frames.shape[0]
+        if B and (frames.min() < 0 or frames.max() >= self.num_frames):
+            bad = frames[(frames < 0) | (frames >= self.num_frames)]
             raise IndexError(f"frame indices {bad[:5].tolist()} are not in the cache (frames 0..{self.num_frames - 1})")
+        V = self.records_per_frame
+        if slots is None:
+            idx = frames * V
+        else:
+            sl = np.broadcast_to(np.asarray(slots, dtype=np.int64).reshape(-1), (B,))
+            if B and (sl.min() < 0 or sl.max() >= V):
+                raise IndexError(f"phrasing slots must be in 0..{V - 1}, got {sl[(sl < 0) | (sl >= V)][:5].tolist()}")
+            idx = frames * V + sl
         k, A, D = (int(self.info[x] or 0) for x in ("k_g", "action_dim", "latent_dim"))
         sid = np.searchsorted(self._stops, idx, side="right")
         groups = [(int(s), np.flatnonzero(sid == s)) for s in np.unique(sid)] if len(self._stops) > 1 else (
@@ -225,9 +275,11 @@ class GeneralistCache:
                 latents[sel, :w] = sh.arrays["latents"][rows, :w]
         return {"actions": actions, "latents": latents, "latents_mask": np.ascontiguousarray(mask), "index": idx}
 
-    def get(self, indices, *, latents_dtype: torch.dtype | None = None, trim: bool = False) -> GeneralistOutput:
-        """Records of the frames with these global indices, as one batched GeneralistOutput."""
-        b = self.get_numpy(indices, trim=trim)
+    def get(self, indices, *, slots=None, latents_dtype: torch.dtype | None = None,
+            trim: bool = False) -> GeneralistOutput:
+        """Records of the frames with these global indices (each with its phrasing slot; default 0,
+        the task string), as one batched GeneralistOutput."""
+        b = self.get_numpy(indices, slots=slots, trim=trim)
         lat = torch.from_numpy(b["latents"])
         if latents_dtype is not None:
             lat = lat.to(latents_dtype)

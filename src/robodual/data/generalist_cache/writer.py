@@ -1,11 +1,12 @@
 """Writing a generalist cache: :class:`GeneralistCacheWriter` appends outputs as committed shards.
 
-Shards hold consecutive frame ranges and are committed one at a time: each shard is written
+Shards hold consecutive record ranges (a record is a frame with one of its task's phrasings,
+:mod:`.format`) and are committed one at a time: each shard is written
 atomically (:func:`robodual.atomic.atomic_file`), then cache_info.json, the commit point, is
 atomically rewritten to list it. A killed caching run therefore leaves every listed shard complete;
 the writer resumes after the last listed shard and deletes anything unlisted. Opening refuses, before
 writing anything, a folder that holds another generalist's cache, a cache for another dataset, or
-anything that is not a cache.
+anything that is not a cache, or a cache made for other phrasings.
 """
 
 from __future__ import annotations
@@ -25,12 +26,15 @@ from .format import (
     LATENT_DTYPES,
     SHARD_PATTERN,
     SHARD_RE,
+    cache_phrasings,
     canonical_json,
     dataset_fingerprint,
     describe_mismatch,
     episode_table,
     load_info,
     open_dataset,
+    phrasings_hash,
+    records_per_frame,
 )
 
 
@@ -46,18 +50,24 @@ def _to_numpy(x, what: str) -> np.ndarray:
 
 
 class GeneralistCacheWriter:
-    """Appends generalist outputs, frame after frame in global-index order, as committed shards.
+    """Appends generalist outputs, record after record in order, as committed shards.
 
     ``GeneralistCacheWriter(path, generalist_fingerprint=..., dataset=...)`` opens (or creates) the
     cache in ``path``. It refuses, before writing anything, when ``path`` holds a cache made by
-    another generalist or for another dataset, or is a non-empty folder that is not a cache. With
-    ``resume=True`` an unfinished cache for the same generalist and dataset continues after its last
-    committed shard (:attr:`next_frame`); with ``resume=False`` its shards are deleted first.
+    another generalist, for another dataset or for other phrasings, or is a non-empty folder that is
+    not a cache. With ``resume=True`` an unfinished cache for the same generalist, dataset and
+    phrasings continues after its last committed shard (:attr:`next_record`); with ``resume=False``
+    its shards are deleted first.
 
-    ``add(actions, latents, latents_mask)`` buffers a batch (torch or numpy; (B, k_g, A),
-    (B, L, D), (B, L)) and commits a shard every ``shard_frames`` frames; ``flush()`` commits what
-    is buffered; ``finish()`` commits the rest and marks the cache complete once every frame is in.
-    ``close()`` (also on leaving a ``with`` block) discards an uncommitted buffer.
+    ``phrasings``: {task string: [phrasing, ...]} with the task string first for every task of the
+    dataset (:func:`.format.cache_phrasings`); None: the task strings only (one record per frame).
+    Record ``frame * V + slot`` (V = :attr:`records_per_frame`) is the frame with phrasing
+    ``slot % n`` of its task's n.
+
+    ``add(actions, latents, latents_mask)`` buffers a batch of records (torch or numpy;
+    (B, k_g, A), (B, L, D), (B, L)) and commits a shard every ``shard_frames`` records; ``flush()``
+    commits what is buffered; ``finish()`` commits the rest and marks the cache complete once every
+    record is in. ``close()`` (also on leaving a ``with`` block) discards an uncommitted buffer.
 
     ``latents_dtype``: "float16" (half the disk and page cache; values beyond float16's range are
     refused) or "float32"; None keeps the dtype of the cache being resumed (float16 for a new one).
@@ -72,6 +82,7 @@ class GeneralistCacheWriter:
         shard_frames: int = 2048,
         latents_dtype: str | None = None,
         resume: bool = True,
+        phrasings: dict[str, list[str]] | None = None,
     ):
         if not isinstance(generalist_fingerprint, str) or not generalist_fingerprint:
             raise ValueError("generalist_fingerprint must be a non-empty string")
@@ -85,6 +96,16 @@ class GeneralistCacheWriter:
         dfp = dataset_fingerprint(ds)
         if dfp["total_frames"] == 0:
             raise ValueError(f"dataset {ds.root} has no frames to cache")
+        if phrasings is None:
+            phrasings = cache_phrasings(ds, "task")
+        bad = [t for t in ds.tasks if not phrasings.get(t) or phrasings[t][0] != t]
+        if bad or set(phrasings) != set(ds.tasks):
+            raise ValueError(
+                f"phrasings must map each task of dataset {ds.root} to its phrasings, the task string first "
+                f"(wrong or missing for {bad[:3] or sorted(set(phrasings) ^ set(ds.tasks))[:3]})"
+            )
+        phrasings = {t: list(phrasings[t]) for t in ds.tasks}
+        phash = phrasings_hash(phrasings)
 
         existing = None
         if self.path.exists():
@@ -114,6 +135,13 @@ class GeneralistCacheWriter:
                     f"({stored.get('root')!r}; {describe_mismatch(stored, dfp)}); "
                     "refusing to overwrite it: choose another output folder or delete that one"
                 )
+            old_phr = existing.get("phrasings") or {t: [t] for t in ds.tasks}  # format 1: task strings
+            if phrasings_hash(old_phr) != phash:
+                raise ValueError(
+                    f"{self.path} holds a generalist cache made for other phrasings ("
+                    f"{records_per_frame(old_phr)} per frame, this run asks for {records_per_frame(phrasings)}; "
+                    "the phrasings differ); refusing to overwrite it: choose another output folder or delete that one"
+                )
             old_dtype = existing["latents_dtype"]
             if resume and latents_dtype is not None and existing["shards"] and old_dtype != latents_dtype:
                 raise ValueError(
@@ -128,7 +156,10 @@ class GeneralistCacheWriter:
             if not info["shards"]:
                 info["latents_dtype"] = latents_dtype or info.get("latents_dtype") or "float16"
             info["dataset"] = dfp  # the same content; refresh root if it moved
-            if info["complete"] and info["shards"] and int(info["shards"][-1]["stop"]) != info["total_frames"]:
+            if info["format_version"] == 1:  # a one-record-per-frame cache keeps its layout as version 2
+                info.update(format_version=CACHE_FORMAT_VERSION, phrasings=phrasings, phrasings_hash=phash,
+                            records_per_frame=1, total_records=info["total_frames"])
+            if info["complete"] and info["shards"] and int(info["shards"][-1]["stop"]) != info["total_records"]:
                 info["complete"] = False
         else:
             info = {
@@ -137,6 +168,10 @@ class GeneralistCacheWriter:
                 "generalist_fingerprint": generalist_fingerprint,
                 "dataset": dfp,
                 "total_frames": dfp["total_frames"],
+                "records_per_frame": records_per_frame(phrasings),
+                "total_records": dfp["total_frames"] * records_per_frame(phrasings),
+                "phrasings": phrasings,
+                "phrasings_hash": phash,
                 "episodes": episode_table(ds),
                 "k_g": None,
                 "action_dim": None,
@@ -170,13 +205,25 @@ class GeneralistCacheWriter:
         return int(self.info["total_frames"])
 
     @property
-    def committed_frames(self) -> int:
+    def records_per_frame(self) -> int:
+        return int(self.info["records_per_frame"])
+
+    @property
+    def total_records(self) -> int:
+        return int(self.info["total_records"])
+
+    @property
+    def phrasings(self) -> dict[str, list[str]]:
+        return self.info["phrasings"]
+
+    @property
+    def committed_records(self) -> int:
         return int(self.info["shards"][-1]["stop"]) if self.info["shards"] else 0
 
     @property
-    def next_frame(self) -> int:
-        """Global index of the next frame :meth:`add` expects."""
-        return self.committed_frames + self._buffered
+    def next_record(self) -> int:
+        """Index of the next record :meth:`add` expects (the global frame index when V = 1)."""
+        return self.committed_records + self._buffered
 
     @property
     def complete(self) -> bool:
@@ -184,11 +231,11 @@ class GeneralistCacheWriter:
 
     # -- writing ---------------------------------------------------------------------------------
     def add(self, actions, latents, latents_mask, *, start: int | None = None) -> None:
-        """Buffer the outputs for frames ``next_frame .. next_frame + B - 1`` (``start``: checked)."""
+        """Buffer the outputs for records ``next_record .. next_record + B - 1`` (``start``: checked)."""
         if self.complete:
             raise RuntimeError(f"generalist cache {self.path} is complete; nothing more can be added")
-        if start is not None and int(start) != self.next_frame:
-            raise ValueError(f"add: got frames from {start}, but the cache expects frame {self.next_frame} next")
+        if start is not None and int(start) != self.next_record:
+            raise ValueError(f"add: got records from {start}, but the cache expects record {self.next_record} next")
         a = _to_numpy(actions, "actions")
         z = _to_numpy(latents, "latents")
         m = _to_numpy(latents_mask, "latents_mask")
@@ -202,8 +249,8 @@ class GeneralistCacheWriter:
             raise ValueError(f"add: inconsistent shapes actions {a.shape}, latents {z.shape}, mask {m.shape}")
         if B == 0:
             return
-        if self.next_frame + B > self.total_frames:
-            raise ValueError(f"add: {B} frames from {self.next_frame} overrun the dataset's {self.total_frames}")
+        if self.next_record + B > self.total_records:
+            raise ValueError(f"add: {B} records from {self.next_record} overrun the cache's {self.total_records}")
         for key, got in (("k_g", a.shape[1]), ("action_dim", a.shape[2]), ("latent_dim", z.shape[2])):
             want = self.info[key]
             if want is None:
@@ -234,7 +281,7 @@ class GeneralistCacheWriter:
                 self.flush()
 
     def flush(self) -> None:
-        """Commit the buffered frames as one shard (no-op when nothing is buffered)."""
+        """Commit the buffered records as one shard (no-op when nothing is buffered)."""
         if not self._buffered:
             return
         n = self._buffered
@@ -248,7 +295,7 @@ class GeneralistCacheWriter:
             latents[row:row + len(z), : z.shape[1]] = z
             mask[row:row + len(z), : m.shape[1]] = m
             row += len(z)
-        start = self.committed_frames
+        start = self.committed_records
         index = np.arange(start, start + n, dtype=np.int64)
         number = len(self.info["shards"])
         name = SHARD_PATTERN.format(number)
@@ -263,11 +310,11 @@ class GeneralistCacheWriter:
         self._buf, self._buffered = [], 0
 
     def finish(self) -> dict:
-        """Commit the rest; mark the cache complete (every dataset frame must be in). Returns the info."""
+        """Commit the rest; mark the cache complete (every record must be in). Returns the info."""
         self.flush()
-        if self.committed_frames != self.total_frames:
+        if self.committed_records != self.total_records:
             raise ValueError(
-                f"finish: the cache holds {self.committed_frames} of the dataset's {self.total_frames} frames"
+                f"finish: the cache holds {self.committed_records} of its {self.total_records} records"
             )
         if not self.info["complete"]:
             self.info["complete"] = True
@@ -275,7 +322,7 @@ class GeneralistCacheWriter:
         return self.info
 
     def close(self) -> None:
-        """Drop uncommitted frames (the cache stays resumable from its last shard)."""
+        """Drop uncommitted records (the cache stays resumable from its last shard)."""
         self._buf, self._buffered = [], 0
 
     def __enter__(self) -> GeneralistCacheWriter:
@@ -285,5 +332,5 @@ class GeneralistCacheWriter:
         self.close()
 
     def __repr__(self) -> str:
-        return (f"GeneralistCacheWriter({str(self.path)!r}, frames={self.committed_frames}/{self.total_frames}, "
+        return (f"GeneralistCacheWriter({str(self.path)!r}, records={self.committed_records}/{self.total_records}, "
                 f"shards={len(self.info['shards'])})")

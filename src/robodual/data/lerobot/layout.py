@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -181,6 +182,25 @@ class EpisodesFile:
     dropped: int
 
 
+class EpisodeStatsRows(Sequence):
+    """The per-episode stats of episode rows, decoded from the episodes tables only when asked for:
+    a dataset of many episodes does not hold them all as Python objects (they are tens of numbers
+    per feature and episode, and only aggregating stats or a fingerprint reads them)."""
+
+    def __init__(self, tables: list[pa.Table | None], refs: list[tuple[int, int]]):
+        self._tables, self._refs = tables, refs
+
+    def __len__(self) -> int:
+        return len(self._refs)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        f, r = self._refs[i]
+        table = self._tables[f]
+        return None if table is None else split_episode_row(table.slice(r, 1).to_pylist()[0])[1]
+
+
 @dataclass
 class CommittedMetadata:
     """What a dataset's info.json commits to.
@@ -189,7 +209,8 @@ class CommittedMetadata:
     more after an interrupted commit). ``episode_files``: the episodes parquet files in name order, each
     with its rows of committed episodes (``episode_index < total_episodes``). ``episodes`` /
     ``episode_stats``: those rows without / as their ``stats/`` columns, ordered by episode_index (a
-    stable sort: rows repeated across files are all kept, in file order).
+    stable sort: rows repeated across files are all kept, in file order); an
+    :class:`EpisodeStatsRows` with ``lazy_stats``.
     """
 
     info: dict
@@ -197,15 +218,16 @@ class CommittedMetadata:
     stored_tasks: int
     episode_files: list[EpisodesFile]
     episodes: list[dict]
-    episode_stats: list[dict | None]
+    episode_stats: Sequence[dict | None]
 
     @property
     def total_episodes(self) -> int:
         return int(self.info["total_episodes"])
 
 
-def read_committed_metadata(root: Path) -> CommittedMetadata:
-    """Read and check meta/info.json, the tasks it counts and the episode rows it commits to."""
+def read_committed_metadata(root: Path, lazy_stats: bool = False) -> CommittedMetadata:
+    """Read and check meta/info.json, the tasks it counts and the episode rows it commits to
+    (``lazy_stats``: their stats decoded on access, see :class:`EpisodeStatsRows`)."""
     info_path = root / INFO_PATH
     if not info_path.exists():
         raise FileNotFoundError(
@@ -249,15 +271,25 @@ def read_committed_metadata(root: Path) -> CommittedMetadata:
             f"LeRobot dataset {root} says total_episodes={total_episodes} but has no "
             f"{EPISODES_DIR}/chunk-*/file-*.parquet"
         )
-    rows = [row for f in files for row in f.table.to_pylist()]
-    rows.sort(key=lambda row: int(row["episode_index"]))
+    rows: list[tuple[dict, tuple[int, int]]] = []
+    stats_tables: list[pa.Table | None] = []
+    for fi, f in enumerate(files):
+        table = f.table
+        if lazy_stats:
+            stat_cols = [c for c in table.column_names if c.startswith("stats/")]
+            stats_tables.append(table.select(stat_cols) if stat_cols else None)
+            table = table.select([c for c in table.column_names if not c.startswith("stats/")])
+        rows += [(row, (fi, ri)) for ri, row in enumerate(table.to_pylist())]
+    rows.sort(key=lambda item: int(item[0]["episode_index"]))
     episodes, episode_stats = [], []
-    for row in rows:
+    for row, _ in rows:
         meta, st = split_episode_row(row)
         for key in _REQUIRED_EPISODE_KEYS:
             if key not in meta or meta[key] is None:
                 raise ValueError(f"{root}: episode {meta['episode_index']} metadata lacks {key!r}")
         episodes.append(meta)
         episode_stats.append(st)
+    if lazy_stats:
+        episode_stats = EpisodeStatsRows(stats_tables, [ref for _, ref in rows])
     return CommittedMetadata(info, tasks[:n_tasks], len(tasks), files, episodes, episode_stats)
 

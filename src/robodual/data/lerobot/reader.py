@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -32,6 +32,9 @@ class LeRobotDataset:
     (``{feature: {stat: np.ndarray}}``), ``num_episodes``, ``num_frames``, ``image_keys`` (features
     stored as video or image), ``video_keys``.
 
+    Per-episode stats stay in the episodes tables until asked for (:meth:`episode_stats`), so a
+    dataset of many episodes opens fast and small; :meth:`iter_frames` streams a camera's frames.
+
     ``tolerance_s``: how far (seconds) a decoded video frame may be from the requested timestamp
     (LeRobot's default 1e-4). ``num_threads``: threads for PNG decoding and for each video decoder.
     """
@@ -44,7 +47,7 @@ class LeRobotDataset:
             raise FileNotFoundError(f"LeRobot dataset root {self.root} does not exist")
         if not self.root.is_dir():
             raise NotADirectoryError(f"LeRobot dataset root {self.root} is not a directory")
-        meta = read_committed_metadata(self.root)
+        meta = read_committed_metadata(self.root, lazy_stats=True)
         info = meta.info
         self.info: dict = info
         self.fps: int = int(info["fps"])
@@ -57,28 +60,30 @@ class LeRobotDataset:
 
         # episodes (info.json is the commit point: rows beyond total_episodes are ignored; of rows
         # repeated for one episode, the last is used)
-        committed = {int(e["episode_index"]): (e, st) for e, st in zip(meta.episodes, meta.episode_stats)}
+        committed = {int(e["episode_index"]): i for i, e in enumerate(meta.episodes)}
         if len(committed) < total_episodes:
             warnings.warn(
                 f"{self.root}: info.json says {total_episodes} episodes but episodes metadata has "
                 f"{len(committed)} of them; loading those only",
                 stacklevel=2,
             )
-        self.episodes: list[dict] = [e for e, _ in committed.values()]
-        self._episode_stats: list[dict | None] = [st for _, st in committed.values()]
+        self.episodes: list[dict] = [meta.episodes[i] for i in committed.values()]
+        self._episode_stats = meta.episode_stats  # decoded per episode when asked for
+        self._stats_row = list(committed.values())
         self._episode_pos = {int(e["episode_index"]): i for i, e in enumerate(self.episodes)}
 
         # stats (recomputed from per-episode stats when stats.json disagrees with the committed frames)
         self.stats: dict[str, dict[str, np.ndarray]] = read_stats_json(self.root)
-        have_ep_stats = bool(self.episodes) and all(s is not None for s in self._episode_stats)
         count = stats_count(self.stats)
         if total_episodes == 0:
             self.stats = {}
-        elif have_ep_stats and (
+        elif self.episodes and (
             not (self.root / STATS_PATH).exists() or (count is not None and count != self.num_frames)
         ):
             # stats.json is missing, or ahead of info.json after an interrupted commit
-            self.stats = aggregate_stats(self._episode_stats)  # type: ignore[arg-type]
+            ep_stats = [self._episode_stats[i] for i in self._stats_row]
+            if all(st is not None for st in ep_stats):
+                self.stats = aggregate_stats(ep_stats)  # type: ignore[arg-type]
 
     # -- simple properties ---------------------------------------------------------------------
     @property
@@ -95,7 +100,7 @@ class LeRobotDataset:
 
     def episode_stats(self, episode_index: int) -> dict | None:
         """Per-episode stats ``{feature: {stat: array}}`` from the episodes metadata (None if absent)."""
-        return self._episode_stats[self._pos(episode_index)]
+        return self._episode_stats[self._stats_row[self._pos(episode_index)]]
 
     def read_extra(self, name: str, default: Any = None) -> Any:
         """meta/<name>.json written by :meth:`LeRobotDatasetWriter.write_extra` (``default`` if absent)."""
@@ -240,37 +245,72 @@ class LeRobotDataset:
             for key in video_keys:
                 h, w, c = image_hwc(self.features[key])
                 arr = None
-                reader: VideoFileReader | None = None
-                try:
-                    for i, e in enumerate(eps):
-                        path = self._video_path(e, key)
-                        if reader is None or reader.path != path:
-                            if reader is not None:
-                                reader.close()
-                            if not path.exists():
-                                raise FileNotFoundError(
-                                    f"{self.root}: video {path} of episode {e['episode_index']} is missing"
-                                )
-                            reader = VideoFileReader(path, self.num_threads)
-                        from_ts = float(e.get(f"videos/{key}/from_timestamp") or 0.0)
-                        q = from_ts + ts[offsets[i] : offsets[i + 1]]
-                        if len(q) == 0:
-                            continue
-                        margin = max(self.tolerance_s, 0.5 / self.fps)
-                        times, images = reader.window(float(q.min()), float(q.max()), margin)
-                        pick = match_frames(
-                            q, times, self.tolerance_s, f"{path} (episode {e['episode_index']}, {key})"
-                        )
-                        if arr is None:
-                            arr = np.empty((n_total, *images[0].shape), dtype=np.uint8)
-                        dst = arr[offsets[i] : offsets[i + 1]]
-                        for j, src in enumerate(pick):
-                            dst[j] = images[src]
-                finally:
-                    if reader is not None:
-                        reader.close()
+                for i, images in self._video_episodes(eps, key, ts, offsets):
+                    if arr is None:
+                        arr = np.empty((n_total, *images.shape[1:]), dtype=np.uint8)
+                    arr[offsets[i] : offsets[i + 1]] = images
                 out[key] = arr if arr is not None else np.empty((0, h, w, c), dtype=np.uint8)
         return {k: out[k] for k in keys}
+
+    def _video_episodes(
+        self, eps: list[dict], key: str, ts: np.ndarray, offsets: np.ndarray
+    ) -> Iterator[tuple[int, np.ndarray]]:
+        """(i, the frames (length, H, W, 3) of ``eps[i]``) for each episode with frames, in order;
+        ``ts``: every frame's timestamp, ``offsets``: where each episode's frames start in ``ts``.
+        One decoder stays open while consecutive episodes share a video file."""
+        reader: VideoFileReader | None = None
+        try:
+            for i, e in enumerate(eps):
+                path = self._video_path(e, key)
+                if reader is None or reader.path != path:
+                    if reader is not None:
+                        reader.close()
+                        reader = None
+                    if not path.exists():
+                        raise FileNotFoundError(
+                            f"{self.root}: video {path} of episode {e['episode_index']} is missing"
+                        )
+                    reader = VideoFileReader(path, self.num_threads)
+                from_ts = float(e.get(f"videos/{key}/from_timestamp") or 0.0)
+                q = from_ts + ts[offsets[i] : offsets[i + 1]]
+                if len(q) == 0:
+                    continue
+                margin = max(self.tolerance_s, 0.5 / self.fps)
+                times, images = reader.window(float(q.min()), float(q.max()), margin)
+                pick = match_frames(q, times, self.tolerance_s, f"{path} (episode {e['episode_index']}, {key})")
+                yield i, np.stack([images[j] for j in pick])
+        finally:
+            if reader is not None:
+                reader.close()
+
+    def iter_frames(self, key: str, rows: int = 256) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Every frame of the image or video feature ``key``, streamed: ``(positions, frames)``
+        pairs, ``positions`` (n,) int64 the frames' places in :meth:`load_columns` order and
+        ``frames`` (n, H, W, 3) uint8. Videos come one episode at a time, image features ``rows``
+        data rows at a time, so memory does not grow with the dataset."""
+        (key,) = self._resolve_keys([key])
+        dtype = self.features[key]["dtype"]
+        if dtype not in IMAGE_DTYPES:
+            raise ValueError(f"{key!r} is not an image or video feature of {self.root} (dtype {dtype})")
+        eps = sorted(self.episodes, key=lambda e: int(e["dataset_from_index"]))
+        cols = self._load(eps, ["index", "timestamp"])  # checks the rows against the episodes metadata
+        if dtype == "video":
+            offsets = np.concatenate([[0], np.cumsum([int(e["length"]) for e in eps])]).astype(np.int64)
+            ts = cols["timestamp"].astype(np.float64)
+            for i, images in self._video_episodes(eps, key, ts, offsets):
+                yield np.arange(offsets[i], offsets[i + 1], dtype=np.int64), images
+            return
+        order = cols["index"]  # sorted: a row's place is the rank of its index
+        if len(order) > 1 and not (np.diff(order) > 0).all():
+            raise ValueError(f"{self.root}: data rows repeat `index` values; frames cannot be placed")
+        ids = pa.array(sorted(int(e["episode_index"]) for e in eps), pa.int64())
+        for path in dict.fromkeys(self._data_path(e) for e in eps):
+            for batch in pq.ParquetFile(path).iter_batches(batch_size=rows, columns=[key, "index", "episode_index"]):
+                t = pa.Table.from_batches([batch])
+                t = t.filter(pc.is_in(t.column("episode_index"), value_set=ids))
+                if t.num_rows:
+                    pos = np.searchsorted(order, t.column("index").to_numpy()).astype(np.int64)
+                    yield pos, self._column_to_numpy(key, t.column(key), t.num_rows)
 
     def _column_to_numpy(self, key: str, col: pa.ChunkedArray, n: int) -> np.ndarray:
         ft = self.features[key]
