@@ -3,7 +3,14 @@ import json
 import numpy as np
 import pytest
 
-from robodual.evaluation.rollout import DEFAULT_EVAL_SEED_START, EpisodeResult, load_instructions, parse_seeds, summarize
+from robodual.evaluation.rollout import (
+    DEFAULT_EVAL_SEED_START,
+    EpisodeResult,
+    evaluate,
+    load_instructions,
+    parse_seeds,
+    summarize,
+)
 
 
 def test_parse_seeds():
@@ -94,6 +101,11 @@ class _FakeEnv:
 
     def hold_action(self, a):
         return np.zeros(4, np.float32)
+
+    view_camera = "view"
+
+    def render_view(self, camera, size):
+        return np.full((size, size, 3), self.t, np.uint8)
 
     def close(self):
         pass
@@ -201,3 +213,204 @@ def test_opposite_task_rate_and_motion_gap_run_on_a_tiny_policy():
     same = instruction_motion_gap(policy, task="drawer-open", instructions=("open the drawer",) * 2,
                                   seeds=[100_000], steps=1)
     assert same["gap"] == 0.0  # same observation, same noise, same words: same action
+
+
+# ------------------------------------------------------------- per-episode records, CLI summary
+def test_cli_summary_prints_each_task_with_its_interval(monkeypatch, capsys):
+    from robodual.cli import main as cli
+    from robodual.evaluation import config
+
+    rs = [EpisodeResult("reach", s, s < 8, 10, 0.0, "x") for s in range(10)]
+    monkeypatch.setattr(config, "run_eval", lambda cfg: summarize(rs, 1.0))
+    assert cli.main(["eval", "--policy", "p", "--tasks", "reach", "--out", "o"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["per_task"]["reach"]["pc_success"] == 80.0
+    assert printed["per_task"]["reach"]["ci95"] == pytest.approx([49.0, 94.3], abs=0.05)
+    assert printed["overall"]["ci95"] == printed["per_task"]["reach"]["ci95"]
+
+
+def test_eval_config_validates_the_video_and_parallel_fields():
+    from robodual.evaluation.config import EvalConfig
+
+    ok = EvalConfig(policy="p", tasks="t", out="o", num_envs=4, video_size=128, video_camera="corner")
+    assert (ok.num_envs, ok.video_size, ok.video_camera) == (4, 128, "corner")
+    assert (EvalConfig(policy="p", tasks="t", out="o").num_envs, EvalConfig(policy="p", tasks="t", out="o").video_size) == (1, 256)
+    for field, bad, msg in (("num_envs", 0, ">= 1"), ("video_size", 8, "16 to 2048"), ("video_camera", " ", "camera")):
+        with pytest.raises(ValueError, match=f"{field} must be .*{msg}"):
+            EvalConfig(policy="p", tasks="t", out="o", **{field: bad})
+
+
+# ------------------------------------------------------------------------------------- videos
+def test_video_frame_is_the_view_beside_the_upscaled_policy_view():
+    from robodual.evaluation.video import video_frame
+
+    view = np.full((32, 32, 3), 7, np.uint8)
+    small = np.arange(8 * 8 * 3, dtype=np.uint8).reshape(8, 8, 3)
+    f = video_frame(view, small, 32)
+    assert f.shape == (32, 64, 3) and np.array_equal(f[:, :32], view)
+    assert np.array_equal(f[:, 32:], np.repeat(np.repeat(small, 4, 0), 4, 1))  # each pixel a 4x4 block
+    assert video_frame(view, None, 32).shape == (32, 32, 3)
+
+
+class _Recording:
+    """Wraps a specialist's batched step to keep every observation image and action it gets."""
+
+    def __init__(self, policy):
+        self.images, self.actions, inner = [], [], policy.select_actions
+
+        def select_actions(obs, instructions, states, *rest):
+            self.images += [o["observation.images.topview"].copy() for o in obs]
+            acts = inner(obs, instructions, states, *rest)
+            self.actions += [np.asarray(a).copy() for a in acts]
+            return acts
+
+        policy.select_actions = select_actions
+
+
+def test_videos_show_the_viewing_camera_and_leave_the_policy_view_bit_identical(tmp_path):
+    import imageio.v3 as iio
+
+    policy = _tiny_text_policy()
+    rec = _Recording(policy)
+    kw = dict(env_name="metaworld", tasks=["reach"], episodes=1, max_steps=3, progress=False)
+    info = evaluate(policy, out=tmp_path / "v", videos=1, video_size=48, **kw)
+    with_video, actions = list(rec.images), list(rec.actions)
+    rec.images.clear(), rec.actions.clear()
+    evaluate(policy, out=tmp_path / "n", videos=0, **kw)
+    assert len(with_video) == 3 and all(a.shape == (16, 16, 3) for a in with_video)
+    assert all(np.array_equal(a, b) for a, b in zip(with_video, rec.images, strict=True))
+    np.testing.assert_array_equal(np.stack(actions), np.stack(rec.actions))  # same noise, same actions
+    video = info["per_task"]["reach"]["video_paths"][0]
+    assert video == "videos/reach_ep000_seed100000.mp4" and info["per_episode"][0]["video"] == video
+    frames = iio.imread(tmp_path / "v" / video, plugin="pyav")
+    assert frames.shape == (4, 48, 96, 3)  # 3 steps + the final state; view | policy view
+    assert info["video"] == {"camera": "corner2", "size": 48, "layout": "viewing camera | policy view (upscaled)"}
+    with pytest.raises(ValueError, match="--video-camera: metaworld has no camera 'nope'"):
+        evaluate(policy, out=tmp_path / "bad", videos=1, video_camera="nope", **kw)
+
+
+def test_view_renders_leave_observations_unchanged_on_aloha():
+    from robodual.envs import make_env
+
+    env = make_env("aloha", "transfer_cube", seed=0, cameras=["top"], image_size=16)
+    try:
+        a = env.reset(seed=3)["observation.images.top"]
+        view = env.render_view(env.view_camera, 40)
+        b = env.reset(seed=3)["observation.images.top"]
+        assert view.shape == (40, 40, 3) and view.std() > 0 and np.array_equal(a, b)
+        with pytest.raises(ValueError, match="unknown camera 'nope'"):
+            env.render_view("nope", 40)
+    finally:
+        env.close()
+
+
+# -------------------------------------------------------------------------- parallel evaluation
+class _PointEnv:
+    """A point moved by the actions from a seed-dependent start; success once x or y leaves
+    [-1, 1], so episode lengths differ; the image shows x."""
+
+    fps, action_dim, proprio_dim, max_episode_steps, view_camera = 10, 4, 4, 12, "view"
+
+    def __init__(self, task="point", key="observation.images.topview"):
+        self.task, self.key, self.instruction = task, key, "go right"
+
+    def reset(self, seed):
+        self.pos, self.t = np.random.default_rng(seed).uniform(-1, 1, 4).astype(np.float32), 0
+        return self._obs()
+
+    def _obs(self):
+        return {self.key: np.full((16, 16, 3), int((np.tanh(self.pos[0]) + 1) * 120), np.uint8),
+                "observation.state": self.pos.copy()}
+
+    def step(self, action):
+        self.pos = (self.pos + 0.5 * np.clip(action, -1, 1)).astype(np.float32)
+        self.t += 1
+        return self._obs(), float(self.pos[0]), False, self.t >= self.max_episode_steps, {"success": np.abs(self.pos[:2]).max() > 1}
+
+    def hold_action(self, a):
+        return np.zeros(4, np.float32)
+
+    def render_view(self, camera, size):
+        return np.zeros((size, size, 3), np.uint8)
+
+    def close(self):
+        pass
+
+
+def _run(policy, n, seeds, key="observation.images.topview", max_steps=12):
+    from robodual.evaluation.vector import Controllers, Episode, run_episodes
+
+    ctl = Controllers(policy, n)
+    try:
+        eps = [Episode(i, s, "go right") for i, s in enumerate(seeds)]
+        return run_episodes([_PointEnv(key=key) for _ in range(n)], ctl, eps, max_steps, keep_actions=True)
+    finally:
+        ctl.close()
+
+
+def _same_episodes(a, b, atol=1e-5):
+    assert [(o.episode.seed, o.steps, o.success, o.held_ticks) for o in a] == \
+           [(o.episode.seed, o.steps, o.success, o.held_ticks) for o in b]
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.stack(x.actions), np.stack(y.actions), atol=atol, rtol=0)
+
+
+def test_parallel_episodes_equal_serial_ones_for_any_policy():
+    class Greedy(_FakePolicy):
+        image_keys = ["observation.images.topview"]
+
+        def select_action(self, obs, instruction):
+            return np.tanh(3 * (1.5 - obs["observation.state"])).astype(np.float32) * [1, 0.5, 0.5, 1]
+
+    seeds = list(range(7))
+    serial = _run(Greedy(), 1, seeds)
+    assert len({o.steps for o in serial}) > 1 and any(o.success for o in serial)  # lengths differ
+    _same_episodes(serial, _run(Greedy(), 3, seeds), atol=0)
+    assert [o.episode.index for o in _run(Greedy(), 3, seeds)] == list(range(7))  # in episode order
+
+
+@pytest.mark.parametrize("aggregation", [True, False])
+def test_batched_specialist_equals_serial_per_episode(aggregation):
+    policy = _tiny_text_policy()
+    policy.config.temporal_aggregation = aggregation
+    seeds = [5, 6, 7, 8, 9]
+    serial = _run(policy, 1, seeds)
+    assert len({o.steps for o in serial}) > 1  # some episodes end early: envs take new ones mid-batch
+    _same_episodes(serial, _run(policy, 3, seeds))
+    # an episode's actions depend on its seed alone, not on what ran before it
+    _same_episodes(serial[-1:], _run(policy, 1, seeds[-1:]))
+
+
+def test_parallel_evaluate_writes_the_serial_results(tmp_path):
+    policy = _tiny_text_policy()
+    kw = dict(env_name="metaworld", tasks=["reach"], episodes=3, max_steps=4, videos=1,
+              video_size=32, progress=False)
+    a = evaluate(policy, out=tmp_path / "a", **kw)
+    b = evaluate(policy, out=tmp_path / "b", num_envs=2, **kw)
+    keys = ("task", "seed", "instruction", "steps", "success", "held_ticks", "video")
+    assert [{k: e[k] for k in keys} for e in a["per_episode"]] == [{k: e[k] for k in keys} for e in b["per_episode"]]
+    np.testing.assert_allclose([e["sum_reward"] for e in a["per_episode"]],
+                               [e["sum_reward"] for e in b["per_episode"]], rtol=1e-4)
+    assert (a["num_envs"], b["num_envs"]) == (1, 2) and (tmp_path / "b" / b["per_episode"][0]["video"]).is_file()
+
+
+def test_dual_runtimes_stay_independent_across_parallel_envs(dual):
+    from helpers import CAM
+
+    from robodual.policies import from_pretrained
+    from robodual.runtime import RuntimePolicy, make_runtime
+
+    base = from_pretrained(dual["dual"])
+
+    def runtime_policy():
+        # a fixed 200 ms generalist latency at 20 Hz: outputs 4 ticks old, past the limit of 3: holds
+        factory = lambda: make_runtime(base, "simulated", generalist_latency_s=0.2, staleness_limit=3)  # noqa: E731
+        return RuntimePolicy(base, factory(), "simulated", factory=factory)
+
+    seeds = [1, 2, 3, 4]
+    serial = _run(runtime_policy(), 1, seeds, key=CAM, max_steps=10)
+    assert sum(o.held_ticks for o in serial) > 0
+    p = runtime_policy()
+    parallel = _run(p, 3, seeds, key=CAM, max_steps=10)
+    _same_episodes(serial, parallel)
+    assert p.runtime.specialist is base.specialist  # the runtime is given back as it was

@@ -81,6 +81,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
 
     summary = {
         "per_task_pc_success": {t: v["pc_success"] for t, v in info["per_task"].items()},
+        "per_task_ci95": {t: v["ci95"] for t, v in info["per_task"].items()},
         "overall_pc_success": info["overall"]["pc_success"],
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "plan": asdict(plan),

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from robodual.envs.rendering import FastRenderer
+from robodual.envs.rendering import FastRenderer, ViewRenderers
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
 
 __all__ = [
@@ -42,6 +42,7 @@ __all__ = [
     "TASKS",
     "CAMERAS",
     "DEFAULT_CAMERAS",
+    "VIEW_CAMERA",
     "INSTRUCTIONS",
     "MAX_EPISODE_STEPS",
     "PARAPHRASES",
@@ -61,6 +62,7 @@ ENV_NAME = "aloha"
 TASKS = ["transfer_cube", "insertion"]
 CAMERAS = ["top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist", "right_wrist"]
 DEFAULT_CAMERAS = ["top"]
+VIEW_CAMERA = "angle"  # evaluation videos: both arms and the table from above the front
 INSTRUCTIONS = {
     "transfer_cube": "pick up the red cube with the right arm and hand it over to the left arm",
     "insertion": "pick up the red peg and the blue socket and insert the peg into the socket",
@@ -198,6 +200,7 @@ class AlohaEnv(RobotEnv):
     """
 
     robot_type = "aloha"
+    view_camera = VIEW_CAMERA
     state_names = list(JOINT_NAMES)
     action_names = list(JOINT_NAMES)
 
@@ -239,6 +242,7 @@ class AlohaEnv(RobotEnv):
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._renderer = FastRenderer(m, self.image_size)
+        self._views = ViewRenderers(m, CAMERAS)
         self._geom_names = [m.geom(i).name for i in range(m.ngeom)]
         self._reward_ids = self._contact_ids()
 
@@ -326,6 +330,10 @@ class AlohaEnv(RobotEnv):
         """``uint8 (S, S, 3)`` image of ``camera`` in the current state."""
         return self._renderer.render(self.data, camera)
 
+    def render_view(self, camera: str, size: int) -> np.ndarray:
+        """``uint8 (size, size, 3)`` image of ``camera`` for people, from its own renderer."""
+        return self._views.render(self.data, camera, size)
+
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {image_key(cam): self.render(cam) for cam in self.camera_names}
         obs[STATE_KEY] = self.joint_state()
@@ -399,6 +407,7 @@ class AlohaEnv(RobotEnv):
         if self._closed:
             return
         self._closed = True
+        self._views.close()
         self._renderer.close()
 
     def __del__(self):  # pragma: no cover - GC order dependent

@@ -46,6 +46,7 @@ class RobotEnv(abc.ABC):
     max_episode_steps: int
     fps: int
     robot_type: str | None = None
+    view_camera: str  #: the camera evaluation videos show by default (an overall view of the scene)
     state_names: list[str]  #: one name per ``observation.state`` entry
     action_names: list[str]  #: one name per ``action`` entry
 
@@ -69,6 +70,12 @@ class RobotEnv(abc.ABC):
     @abc.abstractmethod
     def expert_action(self, obs: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """The scripted expert's action for the current state (``float32``, ``(action_dim,)``)."""
+
+    @abc.abstractmethod
+    def render_view(self, camera: str, size: int) -> np.ndarray:
+        """``uint8 (size, size, 3)`` image of any of the simulator's cameras in the current state,
+        for people (evaluation videos), from a renderer of its own: the observation's cameras and
+        what they render are untouched."""
 
     @abc.abstractmethod
     def close(self) -> None:

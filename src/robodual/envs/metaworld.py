@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from robodual.envs.rendering import FastRenderer
+from robodual.envs.rendering import FastRenderer, ViewRenderers
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
 from robodual.envs.instructions import instruction_for
 
@@ -40,6 +40,7 @@ __all__ = [
     "MT50",
     "CAMERAS",
     "DEFAULT_CAMERAS",
+    "VIEW_CAMERA",
     "MetaWorldEnv",
     "make_env",
     "resolve_tasks",
@@ -51,6 +52,7 @@ ENV_NAME = "metaworld"
 #: All cameras defined in Meta-World's Sawyer scene.
 CAMERAS = ["corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV"]
 DEFAULT_CAMERAS = ["topview"]  # best object localisation per pixel at 64-96 px
+VIEW_CAMERA = "corner2"  # evaluation videos: the whole arm and table from the front corner
 
 
 
@@ -119,6 +121,7 @@ class MetaWorldEnv(RobotEnv):
     """
 
     robot_type = "sawyer"
+    view_camera = VIEW_CAMERA
     state_names = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
     action_names = ["delta_x", "delta_y", "delta_z", "gripper_effort"]
 
@@ -172,6 +175,7 @@ class MetaWorldEnv(RobotEnv):
         self.fps = int(round(1.0 / env.dt))  # 80 Hz: 5 substeps of 2.5 ms
 
         self._renderer = FastRenderer(env.model, self.image_size)
+        self._views = ViewRenderers(env.model, CAMERAS)
         self._flip: dict[str, bool] = {}
 
         self._pending_seed: int | None = int(seed)
@@ -192,6 +196,11 @@ class MetaWorldEnv(RobotEnv):
     def render(self, camera: str) -> np.ndarray:
         """``uint8 (S, S, 3)`` image of ``camera`` in the current state, upright."""
         img = self._renderer.render(self._env.data, camera)
+        return np.ascontiguousarray(img[::-1, ::-1]) if self.camera_upside_down(camera) else img
+
+    def render_view(self, camera: str, size: int) -> np.ndarray:
+        """``uint8 (size, size, 3)`` image of ``camera`` for people, upright, from its own renderer."""
+        img = self._views.render(self._env.data, camera, size)
         return np.ascontiguousarray(img[::-1, ::-1]) if self.camera_upside_down(camera) else img
 
     def _observation(self) -> dict[str, np.ndarray]:
@@ -270,6 +279,7 @@ class MetaWorldEnv(RobotEnv):
         if self._closed:
             return
         self._closed = True
+        self._views.close()
         self._renderer.close()
         try:
             self._env.close()

@@ -25,6 +25,32 @@ def _close_live() -> None:
             pass
 
 
+class ViewRenderers:
+    """Renderers for people (evaluation videos), one per size, apart from the observation's and
+    with its settings (no multisampling, shadows, reflections or skybox): each is created on
+    first use, normally after the observation's renderer exists, and only reads the state, so
+    the observation's images are the same with or without them (tested)."""
+
+    def __init__(self, model, cameras: list[str]):
+        self.model, self.cameras = model, list(cameras)
+        self._by_size: dict[int, FastRenderer] = {}
+
+    def render(self, data, camera: str, size: int) -> np.ndarray:
+        if camera not in self.cameras:
+            raise ValueError(f"unknown camera {camera!r}; valid cameras: {self.cameras}")
+        size = int(size)
+        if size < 8:
+            raise ValueError(f"view size must be >= 8 pixels, got {size}")
+        if size not in self._by_size:
+            self._by_size[size] = FastRenderer(self.model, size)
+        return self._by_size[size].render(data, camera)
+
+    def close(self) -> None:
+        for r in self._by_size.values():
+            r.close()
+        self._by_size.clear()
+
+
 class FastRenderer:
     def __init__(self, model, size: int):
         import mujoco

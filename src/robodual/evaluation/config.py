@@ -27,7 +27,15 @@ class EvalConfig:
             its opposite task's instructions (from --instructions) and report in eval_info.json
             "opposite" how often the policy did the scene's task instead of what it was told.
         max_steps: steps per episode (default: the env's).
-        videos: episodes per task to record.
+        videos: episodes per task to record (the first ones), as videos/<task>_ep<i>_seed<seed>.mp4.
+        video_size: side in pixels of the videos' viewing camera; the policy's own view, upscaled to
+            the same height, is shown beside it (frames video_size x 2 video_size).
+        video_camera: the simulator camera the videos show (default: the env's overall view,
+            Meta-World corner2, ALOHA angle); rendered by a renderer of its own, so what the
+            policy sees is unchanged.
+        num_envs: environments stepped together, the policy batched across them (1: one episode
+            after the other). Every episode's scene and sampling noise come from its seed alone,
+            so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
         replan_every: generalist-only: actions executed of each chunk (1 = re-plan every step).
         runtime: dual policies: "simulated" (default: the generalist asynchronous on simulated time,
@@ -52,6 +60,9 @@ class EvalConfig:
     opposite: bool = False
     max_steps: int | None = None
     videos: int = 1
+    video_size: int = 256
+    video_camera: str | None = None
+    num_envs: int = 1
     guidance_scale: float | None = None
     replan_every: int | None = None
     runtime: str | None = None
@@ -69,6 +80,10 @@ class EvalConfig:
 
         need(self.episodes > 0, "episodes", "> 0")
         need(self.videos >= 0, "videos", ">= 0")
+        need(isinstance(self.video_size, int) and 16 <= self.video_size <= 2048, "video_size", "16 to 2048 pixels")
+        need(self.video_camera is None or (isinstance(self.video_camera, str) and self.video_camera.strip() != ""),
+             "video_camera", "a camera name of the env")
+        need(isinstance(self.num_envs, int) and self.num_envs >= 1, "num_envs", ">= 1")
         need(self.max_steps is None or self.max_steps > 0, "max_steps", "> 0")
         need(self.guidance_scale is None or (math.isfinite(self.guidance_scale) and self.guidance_scale >= 0),
              "guidance_scale", "a finite number >= 0")
@@ -125,14 +140,17 @@ def run_eval(cfg: EvalConfig) -> dict:
         from ..runtime import RuntimePolicy, make_runtime
 
         mode = cfg.runtime or "simulated"
-        policy = RuntimePolicy(policy, make_runtime(
-            policy, mode, control_hz=cfg.control_hz, staleness_limit=cfg.staleness_limit,
-            generalist_every=cfg.generalist_every, generalist_latency_s=cfg.generalist_latency,
-        ), mode)
+        dual = policy
+
+        def factory():
+            return make_runtime(dual, mode, control_hz=cfg.control_hz, staleness_limit=cfg.staleness_limit,
+                                generalist_every=cfg.generalist_every, generalist_latency_s=cfg.generalist_latency)
+
+        policy = RuntimePolicy(dual, factory(), mode, factory=factory)
     info = evaluate(
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
         seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,
-        extra={"instructions": cfg.instructions},
+        num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra={"instructions": cfg.instructions},
     )
     if cfg.opposite:
         # a file: its entries for the opposite tasks (those not in it: their training instruction)

@@ -1,10 +1,12 @@
 """Policy rollouts in simulation and the `eval_info.json` they produce (LeRobot's key names).
 
 eval_info.json: "per_episode" (task, seed, success, steps, sum_reward, instruction, video,
-held_ticks), "per_task" (pc_success, n_episodes, successes, ci95 = Wilson 95% interval [lo, hi] in
+held_ticks: ticks the robot held position because the dual runtime's generalist output was
+older than its staleness limit), "per_task" (pc_success, n_episodes, successes, ci95 = Wilson 95% interval [lo, hi] in
 percent, avg_sum_reward, avg_steps, video_paths, and "per_instruction": {instruction: {n,
 successes, pc_success, ci95}}), "overall" (pc_success, n_episodes, successes, ci95,
-avg_sum_reward, eval_s), "env", and, from `robodual eval`, "instructions" (the set or file used)
+avg_sum_reward, eval_s), "env", "num_envs" (environments stepped together), "video" (camera,
+size), and, from `robodual eval`, "instructions" (the set or file used)
 and "opposite" (see `evaluation.robustness`)."""
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..envs import IMAGE_KEY_PREFIX, make_env
-from ..runtime.dual_runtime import StaleGeneralistError
-from .video import write_video
+from ..envs import IMAGE_KEY_PREFIX, env_module, make_env
+from .vector import Controllers, Episode, run_episodes
+from .video import video_frame, write_video
 
 DEFAULT_EVAL_SEED_START = 100_000  # collection uses seeds from 0 upward
 
@@ -132,28 +134,34 @@ def check_compatible(policy, env) -> None:
 
 
 def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record: bool) -> tuple[EpisodeResult, list]:
-    policy.reset()
-    obs = env.reset(seed=seed)
-    frames, total, success, steps = [], 0.0, False, 0
-    video_key = policy.image_keys[0] if policy.image_keys else None
-    action, held = None, 0
-    for steps in range(1, max_steps + 1):
-        if record and video_key:
-            frames.append(obs[video_key])
-        try:
-            action = policy.select_action(obs, instruction)
-        except StaleGeneralistError:  # what a robot does on this fault: hold position
-            action, held = env.hold_action(action), held + 1
-        obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
-        total += float(reward)
-        if info.get("success"):
-            success = True
-            break
-        if terminated or truncated:
-            break
-    if record and video_key:
-        frames.append(obs[video_key])
-    return EpisodeResult(env.task, seed, success, steps, total, instruction, held_ticks=held), frames
+    """One episode on `env` (`evaluation.vector.run_episodes` with one environment); frames: the
+    policy's first camera, when `record`."""
+    key = policy.image_keys[0] if policy.image_keys else None
+    ctl = Controllers(policy, 1)
+    try:
+        (out,) = run_episodes([env], ctl, [Episode(0, seed, instruction, record and key is not None)], max_steps,
+                              frame=lambda e, obs: obs[key])
+    finally:
+        ctl.close()
+    return _result(env.task, out), out.frames
+
+
+def _result(task: str, out) -> EpisodeResult:
+    ep = out.episode
+    return EpisodeResult(task, ep.seed, out.success, out.steps, out.sum_reward, ep.instruction,
+                         held_ticks=out.held_ticks)
+
+
+def video_frames(policy, env_name: str, camera: str | None, size: int):
+    """What a video frame is made of (`video.video_frame`): the env's viewing camera `camera`
+    (None: its default) at `size`, beside the policy's first camera. Returns frame(env, obs)."""
+    key = policy.image_keys[0] if policy.image_keys else None
+
+    def frame(env, obs):
+        view = env.render_view(camera or env.view_camera, size)
+        return video_frame(view, None if key is None else obs[key], size)
+
+    return frame
 
 
 def evaluate(
@@ -170,42 +178,85 @@ def evaluate(
     videos: int = 1,
     progress: bool = True,
     extra: dict | None = None,
+    num_envs: int = 1,
+    video_size: int = 256,
+    video_camera: str | None = None,
 ) -> dict:
     """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`.
 
     Episode i of a task runs seed `seeds[i]` with instruction i mod len(instructions[task]) (the
-    env's training instruction for a task `instructions` does not name). A policy with a
-    `summary()` (a runtime) adds its timing summary under "runtime"; `extra` is added as is."""
+    env's training instruction for a task `instructions` does not name); its sampling noise is
+    seeded with the same seed. `num_envs` environments per task run at once, the policy batched
+    across them (`evaluation.vector`; 1: one after the other, the same results). The first
+    `videos` episodes of each task are recorded to `videos/<task>_ep<i>_seed<seed>.mp4`: the
+    env's viewing camera `video_camera` (None: the env's default) at `video_size` pixels beside
+    the policy's view. A policy with a `summary()` (a runtime) adds its timing summary under
+    "runtime"; `extra` is added as is."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = seeds if seeds is not None else parse_seeds(None, episodes)
     if len(seeds) < episodes:
         raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     cams = policy_cameras(policy)
     size = image_size or policy.image_size
+    if videos and video_camera is not None:
+        valid = list(getattr(env_module(env_name), "CAMERAS", [video_camera]))
+        if video_camera not in valid:
+            raise ValueError(f"--video-camera: {env_name} has no camera {video_camera!r}; valid cameras: {valid}")
+    frame = video_frames(policy, env_name, video_camera, video_size) if videos else None
     results: list[EpisodeResult] = []
+    view_cameras: list[str] = []
     t0 = time.perf_counter()
     bar = tqdm(total=episodes * len(tasks), desc="eval", disable=not progress, dynamic_ncols=True)
-    for task in tasks:
-        env = make_env(env_name, task, seed=seeds[0], cameras=cams, image_size=size)
-        try:
-            check_compatible(policy, env)
-            texts = (instructions or {}).get(task) or [env.instruction]
-            limit = max_steps or env.max_episode_steps
-            for i in range(episodes):
-                res, frames = run_episode(env, policy, seeds[i], texts[i % len(texts)], limit, record=i < videos)
-                if frames:
-                    res.video = str(write_video(out / "videos" / f"{task}_ep{i:03d}_seed{seeds[i]}.mp4", frames, env.fps).relative_to(out))
-                results.append(res)
-                bar.update(1)
-                done = sum(r.success for r in results)
-                bar.set_postfix(task=task, success=f"{done}/{len(results)}")
-        finally:
-            env.close()
-    bar.close()
+    ctl = Controllers(policy, min(num_envs, episodes))
+    try:
+        for task in tasks:
+            envs = []
+            try:
+                for _ in range(min(num_envs, episodes)):
+                    envs.append(make_env(env_name, task, seed=seeds[0], cameras=cams, image_size=size))
+                env = envs[0]
+                check_compatible(policy, env)
+                if frame is not None:
+                    view_cameras.append(video_camera or env.view_camera)
+                texts = (instructions or {}).get(task) or [env.instruction]
+                limit = max_steps or env.max_episode_steps
+                todo = [Episode(i, seeds[i], texts[i % len(texts)], record=i < videos) for i in range(episodes)]
+                done: list[int] = []
+                paths: dict[int, str] = {}
+
+                def finished(o, task=task, fps=env.fps):
+                    if o.frames:  # written as soon as the episode ends; its frames are let go
+                        name = f"{task}_ep{o.episode.index:03d}_seed{o.episode.seed}.mp4"
+                        paths[o.episode.index] = str(write_video(out / "videos" / name, o.frames, fps).relative_to(out))
+                        o.frames = []
+                    done.append(int(o.success))
+                    bar.update(1)
+                    k = sum(r.success for r in results) + sum(done)
+                    bar.set_postfix(task=task, success=f"{k}/{len(results) + len(done)}")
+
+                for o in run_episodes(envs, ctl, todo, limit, frame=frame, on_done=finished):
+                    res = _result(task, o)
+                    res.video = paths.get(o.episode.index)
+                    results.append(res)
+            finally:
+                for e in envs:
+                    e.close()
+        summary = ctl.summary()
+    finally:
+        ctl.close()
+        bar.close()
     info = summarize(results, time.perf_counter() - t0)
     info["env"] = env_name
-    if hasattr(policy, "summary"):
+    info["num_envs"] = int(num_envs)
+    if videos:
+        info["video"] = {"camera": (view_cameras or [video_camera])[0], "size": int(video_size),
+                         "layout": "viewing camera | policy view (upscaled)"}
+    if summary is not None:
+        info["runtime"] = summary
+    elif hasattr(policy, "summary"):
         info["runtime"] = policy.summary()
     info.update(extra or {})
     write_eval_info(out, info)
@@ -214,11 +265,11 @@ def evaluate(
 
 def write_eval_info(out: str | Path, info: dict) -> Path:
     """Write `out/eval_info.json` atomically."""
-    out = Path(out)
-    tmp = out / ".eval_info.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2))
-    tmp.replace(out / "eval_info.json")
-    return out / "eval_info.json"
+    from ..atomic import atomic_write_json
+
+    path = Path(out) / "eval_info.json"
+    atomic_write_json(info, path)
+    return path
 
 
 def success_stats(results: list[EpisodeResult]) -> dict:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from diffusers import DDIMScheduler
 from torch import nn
 
 from ..common.images import images_to_tensor
@@ -96,6 +97,44 @@ class SpecialistPolicyConfig:
         return cls(**d)
 
 
+class ControlState:
+    """One episode's control state: the temporal-aggregation buffer, the open-loop queue, and the
+    generator of the sampling noise (None: torch's global RNG). `SpecialistPolicy.select_actions`
+    takes one per environment, so environments stepped together never share any of it."""
+
+    def __init__(self, chunk_size: int, m: float):
+        self.aggregator = TemporalAggregator(chunk_size, m)
+        self.queue: list[np.ndarray] = []
+        self.generator: torch.Generator | None = None
+
+    def reset(self) -> None:
+        """Forget the episode's actions (the noise generator runs on)."""
+        self.aggregator.reset()
+        self.queue = []
+
+    def seed(self, seed: int | None, device: torch.device | str = "cpu") -> None:
+        """Draw this episode's sampling noise from a generator seeded with `seed` (None: torch's
+        global RNG), so an episode's actions do not depend on what ran before it."""
+        self.generator = None if seed is None else torch.Generator(device=device).manual_seed(int(seed))
+
+
+class BoundSpecialist:
+    """A SpecialistPolicy acting on one `ControlState` (one of several environments): what a
+    runtime of its own steps; everything else is the policy's."""
+
+    def __init__(self, policy: "SpecialistPolicy", state: ControlState):
+        self.policy, self.control_state = policy, state
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self) -> None:
+        self.control_state.reset()
+
+    def select_action(self, obs, instruction, generalist=None, age=0) -> np.ndarray:
+        return self.policy.select_actions([obs], [instruction], [self.control_state], [generalist], [age])[0]
+
+
 #: normalisation-stats key of the generalist's action space (its bins live in [-1, 1] of these).
 GENERALIST_ACTION_STATS = "generalist.action"
 
@@ -122,8 +161,7 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         self.model = SpecialistModel(config.specialist)
         self.scheduler = make_scheduler(config.specialist)
         self._text: TextEmbedder | None = None
-        self.aggregator = TemporalAggregator(config.specialist.chunk_size, config.specialist.aggregation_m)
-        self._queue: list[np.ndarray] = []
+        self.control_state = self.new_state()  # what select_action acts on (one environment)
         self.clipped_states = 0  # control steps whose state was clipped into the trained range
 
     # --- the Policy protocol ------------------------------------------------------------------
@@ -245,14 +283,30 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         return loss, {}
 
     # --- inference ----------------------------------------------------------------------------
+    def new_state(self) -> ControlState:
+        """A fresh control state for one environment (see `select_actions`)."""
+        return ControlState(self.config.specialist.chunk_size, self.config.specialist.aggregation_m)
+
+    def bind(self, state: ControlState | None = None) -> BoundSpecialist:
+        """This policy on its own control state (default: a new one)."""
+        return BoundSpecialist(self, state or self.new_state())
+
+    @property
+    def aggregator(self) -> TemporalAggregator:
+        return self.control_state.aggregator
+
     def reset(self) -> None:
-        self.aggregator.reset()
-        self._queue = []
+        self.control_state.reset()
+
+    def seed_noise(self, seed: int | None) -> None:
+        """Seed the sampling noise of `select_action` (None: torch's global RNG, the default)."""
+        self.control_state.seed(seed, self.device)
 
     @torch.no_grad()
-    def predict_chunk(self, cond: SpecialistCondition, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Un-normalised action chunk (B, k_s, A)."""
-        x = sample(self.model, self.scheduler, cond, generator=generator, inference=self.inference)
+    def predict_chunk(self, cond: SpecialistCondition, generator: torch.Generator | None = None,
+                      noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Un-normalised action chunk (B, k_s, A); `noise`: the initial sample (B, k_s, A)."""
+        x = sample(self.model, self.scheduler, cond, generator=generator, inference=self.inference, noise=noise)
         return self.stats[self.config.action_key].unnormalize(x.float())
 
     @torch.no_grad()
@@ -260,8 +314,9 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         self, obs: dict[str, np.ndarray], instruction: str,
         generalist: GeneralistOutput | None = None, age: int = 0,
     ) -> np.ndarray:
-        if not self.config.temporal_aggregation and self._queue:
-            return self._queue.pop(0)
+        return self.select_actions([obs], [instruction], [self.control_state], [generalist], [age])[0]
+
+    def _state_row(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         # refused: missing or malformed cameras, a state that is NaN/inf or beyond float32; clipped
         # (and counted in `clipped_states`): a finite state outside the range training covered
         check_observation(self, obs, state_margin=math.inf)
@@ -271,16 +326,61 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
             clipped = np.clip(state, *bounds)
             self.clipped_states += int(not np.array_equal(clipped, state))
             state = clipped
-        state = torch.as_tensor(state.astype(np.float32))[None]
-        images = {k: np.asarray(obs[k])[None] for k in self.image_keys}
-        cond = self.build_condition(state, images, [instruction], generalist, age)
-        # a non-finite chunk is refused before it reaches the aggregation buffer
-        chunk = check_action(self.predict_chunk(cond)[0].cpu().numpy())
-        if self.config.temporal_aggregation:
-            self.aggregator.add(chunk)
-            return self.aggregator.pop()
-        self._queue = list(chunk[1:])
-        return chunk[0]
+        return torch.as_tensor(state.astype(np.float32))
+
+    @torch.no_grad()
+    def select_actions(
+        self, observations: list[dict[str, np.ndarray]], instructions: list[str], states: list[ControlState],
+        generalists: list[GeneralistOutput | None] | None = None, ages: list[int] | None = None,
+    ) -> list[np.ndarray]:
+        """One control step of several environments at once, one `ControlState` each (their
+        buffers and noise generators stay separate): the chunks of all environments that need one
+        are sampled as one batch. Each environment's initial noise comes from its own state's
+        generator, so its actions equal those of `select_action` on that environment alone up to
+        float rounding of the batched model (schedulers that draw noise in their steps, unlike
+        DDIM, sample each environment on its own). `generalists` / `ages`: per environment."""
+        n = len(observations)
+        generalists = generalists or [None] * n
+        ages = ages or [0] * n
+        if not len(instructions) == len(states) == len(generalists) == len(ages) == n:
+            raise ValueError("select_actions: one instruction, state, generalist output and age per observation")
+        actions: list[np.ndarray | None] = [None] * n
+        todo = []
+        for i, st in enumerate(states):
+            if not self.config.temporal_aggregation and st.queue:
+                actions[i] = st.queue.pop(0)
+            else:
+                todo.append(i)
+        if not todo:
+            return actions
+        if (generalists[todo[0]] is not None) != all(generalists[i] is not None for i in todo):
+            raise ValueError("select_actions: either every environment has a generalist output or none")
+        rows = [todo] if isinstance(self.scheduler, DDIMScheduler) or len(todo) == 1 else [[i] for i in todo]
+        for idx in rows:
+            state = torch.stack([self._state_row(observations[i]) for i in idx])
+            images = {k: np.stack([np.asarray(observations[i][k]) for i in idx]) for k in self.image_keys}
+            gen = _cat_outputs([generalists[i] for i in idx]) if generalists[idx[0]] is not None else None
+            age = ages[idx[0]] if len(idx) == 1 else torch.as_tensor([ages[i] for i in idx])
+            cond = self.build_condition(state, images, [instructions[i] for i in idx], gen, age)
+            gens = [states[i].generator for i in idx]
+            noise = None
+            if any(g is not None for g in gens) or len(idx) > 1:
+                dtype = next(self.model.parameters()).dtype
+                cfg = self.config.specialist
+                noise = torch.cat([torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=g, device=self.device,
+                                               dtype=dtype) for g in gens])
+            extra = {} if noise is None else {"noise": noise}  # None: the one-environment call, as before
+            chunks = self.predict_chunk(cond, generator=gens[0] if len(idx) == 1 else None, **extra).cpu().numpy()
+            for j, i in enumerate(idx):
+                # a non-finite chunk is refused before it reaches the aggregation buffer
+                chunk = check_action(chunks[j])
+                if self.config.temporal_aggregation:
+                    states[i].aggregator.add(chunk)
+                    actions[i] = states[i].aggregator.pop()
+                else:
+                    states[i].queue = list(chunk[1:])
+                    actions[i] = chunk[0]
+        return actions
 
     # --- persistence --------------------------------------------------------------------------
     def config_dict(self) -> dict:
@@ -296,3 +396,23 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         policy = cls(config, stats, inference=inference)
         load_weights(policy.model, d / WEIGHTS_NAME)
         return policy.to(device).eval()
+
+
+def _cat_outputs(outs: list[GeneralistOutput]) -> GeneralistOutput:
+    """Batch-of-one generalist outputs -> one batch (latents padded to the longest, masked)."""
+    if len(outs) == 1:
+        return outs[0]
+    width = max(o.latents.shape[1] for o in outs)
+
+    def pad(x: torch.Tensor, value) -> torch.Tensor:
+        extra = width - x.shape[1]
+        if not extra:
+            return x
+        return torch.cat([x, x.new_full((x.shape[0], extra, *x.shape[2:]), value)], dim=1)
+
+    return GeneralistOutput(
+        actions=torch.cat([o.actions for o in outs]),
+        latents=torch.cat([pad(o.latents, 0) for o in outs]),
+        latents_mask=torch.cat([pad(o.latents_mask, False) for o in outs]),
+        tick=outs[0].tick,
+    )

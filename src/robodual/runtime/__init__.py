@@ -59,10 +59,13 @@ def make_runtime(
 
 
 class RuntimePolicy:
-    """A DualRuntime behind the Policy interface (reset / select_action), for `evaluate`."""
+    """A DualRuntime behind the Policy interface (reset / select_action), for `evaluate`.
 
-    def __init__(self, policy, runtime: DualRuntime, mode: str):
-        self.policy, self.runtime, self.mode = policy, runtime, mode
+    factory: builds another runtime like `runtime` (same policy, mode and settings), for
+    evaluations that step several environments at once, one runtime each (`fork`)."""
+
+    def __init__(self, policy, runtime: DualRuntime, mode: str, factory=None):
+        self.policy, self.runtime, self.mode, self.factory = policy, runtime, mode, factory
         self.image_keys = policy.image_keys
 
     def __getattr__(self, name):  # action_dim, proprio_dim, image_size, ... of the dual policy
@@ -73,6 +76,12 @@ class RuntimePolicy:
 
     def select_action(self, obs, instruction):
         return self.runtime.step(obs, instruction)
+
+    def fork(self) -> DualRuntime:
+        """A new, independent runtime like this one (its own channel and tick count)."""
+        if self.factory is None:
+            raise ValueError("this RuntimePolicy has no runtime factory; pass factory= to step several environments")
+        return self.factory()
 
     def summary(self) -> dict:
         return {"mode": self.mode, **self.runtime.summary()}

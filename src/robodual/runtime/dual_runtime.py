@@ -105,6 +105,16 @@ class DualRuntime:
     # -- control -------------------------------------------------------------------------------
     def step(self, obs: dict, instruction: str) -> np.ndarray:
         """One control tick: observation -> action. Raises StaleGeneralistError past the limit."""
+        out, age = self.begin(obs, instruction)
+        t0 = time.perf_counter()
+        action = self.specialist.select_action(obs, instruction, generalist=out, age=age)
+        self.end(t0, time.perf_counter())
+        return action
+
+    def begin(self, obs: dict, instruction: str) -> tuple[GeneralistOutput, int]:
+        """The first half of `step`: the tick's generalist output and its age, for the caller to
+        run the specialist on (several runtimes' specialists batched, in evaluation), then `end`.
+        Raises StaleGeneralistError past the limit (the tick is then complete)."""
         t_start = time.perf_counter()
         tick = self.tick
         self.tick += 1
@@ -137,9 +147,13 @@ class DualRuntime:
             # executed when control resumes, so temporal aggregation starts afresh
             self.specialist.reset()
             raise StaleGeneralistError(tick, age, self.staleness_limit)
-        t0 = time.perf_counter()
-        action = self.specialist.select_action(obs, instruction, generalist=out, age=age)
-        t1 = time.perf_counter()
+        self._open = (tick, t_start, out, age)
+        return out, age
+
+    def end(self, t0: float, t1: float) -> None:
+        """The second half of `step`: record the tick whose specialist ran from t0 to t1
+        (perf_counter seconds)."""
+        tick, t_start, out, age = self._open
         tick_s = t1 - t_start
         self.records.append(TickRecord(
             tick=tick, specialist_ms=(t1 - t0) * 1e3, age=age, generalist_tick=out.tick,
@@ -147,7 +161,6 @@ class DualRuntime:
             missed_deadline=bool(self.period_s is not None and tick_s > self.period_s), tick_ms=tick_s * 1e3,
             episode=self.episode,
         ))
-        return action
 
     def summary(self) -> dict:
         return summarize(self.records, self.events)
