@@ -3,6 +3,11 @@
     python benchmarks/bench_specialist.py                      # both presets, summary lines
     python benchmarks/bench_specialist.py --preset paper --threads 2 --json
     python benchmarks/bench_specialist.py --baseline           # also time inference="eager" (plain module code)
+    python benchmarks/bench_specialist.py --inference eager    # time the plain module code as the step
+
+Every result also has the step's FLOPs (FlopCounterMode over one eager step: matmuls, convolutions
+and attention) and the fraction of this machine's matmul peak at the step's dtype that the timed
+step reaches, the peak measured in the same run (`--no-flops` skips both).
 
 Timings on a shared machine are noisy: compare numbers from one run (the baseline is timed in
 the same process, interleaved), and prefer --threads 1 when other processes use the cores. With
@@ -28,6 +33,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--dtype", choices=DTYPES, default="float32")
     ap.add_argument("--baseline", action="store_true", help='also time inference="eager" (the plain module code)')
+    ap.add_argument("--inference", choices=["auto", "fast", "eager"], default="auto",
+                    help="the policy's inference path for the timed step")
+    ap.add_argument("--no-flops", action="store_true", help="skip the FLOP count and the matmul peak")
     ap.add_argument("--json", action="store_true", help="print the full result as JSON")
     args = ap.parse_args(argv)
 
@@ -36,6 +44,7 @@ def main(argv: list[str] | None = None) -> None:
         bench_specialist(
             p, image_size=args.image_size, cameras=args.cameras, threads=args.threads, repeats=args.repeats,
             warmup=args.warmup, dtype=args.dtype, baseline=args.baseline,
+            inference=args.inference, flops=not args.no_flops,
         )
         for p in presets
     ]
@@ -51,6 +60,10 @@ def main(argv: list[str] | None = None) -> None:
         )
         if "baseline_step_ms" in r:
             line += f"; baseline {r['baseline_step_ms']:.1f} ms ({r['speedup_vs_baseline']:.2f}x)"
+        if "step_flops" in r:
+            line += (f"; {r['step_flops'] / 1e9:.2f} GFLOP/step = {r['step_gflops_per_s']:.0f} GFLOP/s, "
+                     f"{100 * r['peak_fraction']:.0f}% of the measured {r['peak']['dtype']} matmul peak "
+                     f"({r['peak']['gflops_per_s']:.0f} GFLOP/s)")
         if "precision_check" in r:
             line += f"; max |err| vs fp32 {r['precision_check']['max_abs_err']:.3g}"
         print(line)

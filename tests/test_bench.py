@@ -5,7 +5,7 @@ import pytest
 import torch
 from diffusers import DDIMScheduler
 
-from robodual.evaluation.bench import bench_specialist
+from robodual.evaluation.bench import bench_specialist, count_flops, matmul_peak
 from robodual.records import SpecialistCondition
 from robodual.specialist import inference
 from robodual.specialist.configuration import SensorConfig, SpecialistConfig
@@ -99,6 +99,28 @@ def test_ddim_steps_equal_ddim_scheduler(prediction_type, clip, steps, dtype, sp
         y = ref_sched.step(out, t, y).prev_sample
         assert x.dtype == y.dtype and torch.equal(x, y), (i, (x - y).abs().max())
 
+
+
+def test_count_flops_counts_matmuls_and_the_bench_reports_flops_and_peak():
+    a, b = torch.randn(3, 5), torch.randn(5, 7)
+    assert count_flops(lambda: a @ b) == 2 * 3 * 5 * 7
+    lin = torch.nn.Linear(4, 6)
+    assert count_flops(lambda: lin(torch.randn(2, 4))) == 2 * 2 * 4 * 6
+    peak = matmul_peak(n=64, repeats=1)
+    assert peak["gflops_per_s"] > 0 and peak["dtype"] == "float32" and peak["matmul"] == 64
+    kw = dict(image_size=32, threads=1, repeats=1, warmup=0)
+    r8 = bench_specialist("cpu", inference="eager", **kw)
+    r16 = bench_specialist("cpu", overrides={"chunk_size": 16}, **kw)
+    assert r8["inference"] == "eager" and r16["inference"] == "fast"
+    assert r8["chunk_size"] == 8 and r16["chunk_size"] == 16
+    # the denoiser's matmuls grow with k_s; the encoders do not
+    assert 0 < r8["step_flops"] < r16["step_flops"] < 2 * r8["step_flops"]
+    for r in (r8, r16):
+        assert r["peak"]["gflops_per_s"] > 0 and r["peak"]["threads"] == 1
+        assert r["peak_fraction"] == pytest.approx(r["step_flops"] / (r["step_ms"] * 1e-3) / 1e9
+                                                   / r["peak"]["gflops_per_s"])
+    with pytest.raises(ValueError, match="inference must be one of"):
+        bench_specialist("cpu", inference="compiled", **kw)
 
 @pytest.mark.parametrize("spacing,timesteps", [("trailing", [99, 79, 59, 39, 19]), ("leading", [80, 60, 40, 20, 0])])
 def test_ddim_steps_last_step_lands_on_final_alpha_as_diffusers(spacing, timesteps):

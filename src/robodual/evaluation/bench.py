@@ -6,6 +6,7 @@ cross-attention keys/values for both guidance branches, then the DDIM steps (5 i
 classifier-free guidance run as one 2B batch, and un-normalisation. `bench_specialist` times the
 whole step and, separately, its two halves (observation encoding vs. denoising loop), all in one
 process and interleaved, so the numbers are comparable with each other even on a busy machine.
+It also counts the step's FLOPs and sets them against a matmul peak measured in the same run.
 """
 
 from __future__ import annotations
@@ -45,12 +46,15 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def build_policy(preset: str, *, image_size: int | None = None, cameras: int = 1, seed: int = 0) -> SpecialistPolicy:
-    """A randomly initialised policy for the preset (action_dim 7, proprio_dim 8, latent_dim 384)."""
+def build_policy(preset: str, *, image_size: int | None = None, cameras: int = 1, seed: int = 0,
+                 overrides: dict | None = None) -> SpecialistPolicy:
+    """A randomly initialised policy for the preset (action_dim 7, proprio_dim 8, latent_dim 384);
+    overrides: further SpecialistConfig fields (e.g. chunk_size)."""
     if cameras < 1:
         raise ValueError(f"cameras must be >= 1, got {cameras}")
     names = ["observation.images.rgb"] if cameras == 1 else [f"observation.images.cam{i}" for i in range(cameras)]
-    cfg = make_preset(preset, sensor_names=names, action_dim=ACTION_DIM, proprio_dim=PROPRIO_DIM, latent_dim=LATENT_DIM)
+    cfg = make_preset(preset, sensor_names=names, action_dim=ACTION_DIM, proprio_dim=PROPRIO_DIM, latent_dim=LATENT_DIM,
+                      **(overrides or {}))
     if image_size is not None:
         for s in cfg.sensors:
             s.image_size = image_size
@@ -80,6 +84,9 @@ def bench_specialist(
     warmup: int = 5,
     dtype: str = "float32",
     baseline: bool = False,
+    inference: str = "auto",
+    flops: bool = True,
+    overrides: dict | None = None,
 ) -> dict:
     """Median latency (ms) of one specialist control step at batch 1, and where it goes.
 
@@ -89,7 +96,11 @@ def bench_specialist(
     bf16, "bfloat16-sensors" only the sensor encoders + resamplers (neither is the paper's
     precision: `precision_check` reports the deviation of sampled chunks from float32). baseline=True also times the plain
     module code (`sample(..., inference="eager")`: no inference fast paths, the scheduler's own
-    `step`) in the same process; "inference" says which path the timed step took.
+    `step`) in the same process; "inference" says which path the timed step took. inference
+    ("auto" | "fast" | "eager") is the policy's `inference` for the timed step. flops=True counts
+    the step's FLOPs (`step_flops`) and measures this machine's matmul peak at the step's dtype
+    (`peak`) in the same run: `peak_fraction` is step_flops / step time / peak. overrides: further
+    SpecialistConfig fields of the preset (e.g. {"chunk_size": 16}).
 
     Returned keys: step_ms (median) / step_ms_p90 of the whole control step; encode_ms (uint8 ->
     float, sensor encoders + resamplers, condition tokens and cross-attention K/V of both
@@ -98,19 +109,23 @@ def bench_specialist(
     """
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    if inference not in _diffusion.INFERENCE_MODES:
+        raise ValueError(f"inference must be one of {_diffusion.INFERENCE_MODES}, got {inference!r}")
     if repeats < 1 or warmup < 0:
         raise ValueError("need repeats >= 1 and warmup >= 0")
     old_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline)
+        return _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, inference, flops, overrides)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dict:
-    policy = build_policy(preset, image_size=image_size, cameras=cameras)
+def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, inference="auto", flops=True,
+           overrides=None) -> dict:
+    policy = build_policy(preset, image_size=image_size, cameras=cameras, overrides=overrides)
+    policy.inference = inference
     model, cfg = policy.model, policy.config.specialist
     parts = model.parameter_breakdown()
     precision = _precision_check(policy, dtype) if dtype != "float32" else None
@@ -190,6 +205,7 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
         },
         "image_size": sizes[0] if len(set(sizes)) == 1 else sizes,
         "cameras": len(cfg.sensors),
+        "chunk_size": cfg.chunk_size,
         "threads": torch.get_num_threads(),
         "dtype": dtype,
         "inference": path,
@@ -201,11 +217,47 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline) -> dic
     }
     if precision is not None:
         out["precision_check"] = precision
+    if flops:
+        def eager_step():  # reference_step outside inference mode (FlopCounterMode tracks modules by autograd)
+            cond = condition()
+            enc, guide = _diffusion._encode(model, cond, None, False)
+            x = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=noise_gen, dtype=enc.cond_vec.dtype)
+            return _diffusion._denoise(model, policy.scheduler, enc, x, guide, None, None, noise_gen, False)
+
+        n = count_flops(eager_step)
+        peak = matmul_peak(torch.bfloat16 if dtype == "bfloat16" else torch.float32)
+        achieved = n / (out["step_ms"] * 1e-3) / 1e9
+        out["step_flops"] = n
+        out["step_gflops_per_s"] = achieved
+        out["peak"] = peak
+        out["peak_fraction"] = achieved / peak["gflops_per_s"]
     if baseline:
         b = statistics.median(times["baseline_step"])
         out["baseline_step_ms"] = b
         out["speedup_vs_baseline"] = b / out["step_ms"]
     return out
+
+
+def count_flops(fn: Callable[[], Any]) -> int:
+    """FLOPs of one call of `fn` (matmuls, convolutions and attention, as torch's FlopCounterMode
+    counts them: 2 per multiply-add; element-wise ops are not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:  # grad mode on: its module tracking hooks into autograd
+        fn()
+    return int(counter.get_total_flops())
+
+
+def matmul_peak(dtype: torch.dtype = torch.float32, n: int = 1024, repeats: int = 10) -> dict:
+    """This machine's measured matmul throughput (best of `repeats` n x n x n products) at the
+    current torch thread count: the reference for a step's `peak_fraction`."""
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(n, n, generator=g).to(dtype) for _ in range(2))
+    a @ b  # warm-up (oneDNN / BLAS kernel selection)
+    best = min(_timeit(lambda: a @ b) for _ in range(repeats))
+    return {"gflops_per_s": 2 * n**3 / (best * 1e-3) / 1e9, "dtype": str(dtype).replace("torch.", ""),
+            "matmul": n, "threads": torch.get_num_threads()}
 
 
 def _convert(model: torch.nn.Module, dtype: str) -> None:
