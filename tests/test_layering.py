@@ -20,6 +20,8 @@ ALLOWED = {
     "training": {"(root)", "common", "data", "specialist", "generalist", "policies"},
     "evaluation": {"(root)", "common", "data", "envs", "specialist", "generalist", "policies", "runtime"},
     "server": {"(root)", "policies", "runtime", "client"},
+    "experiment": {"(root)", "common", "data", "envs", "specialist", "generalist", "policies", "runtime", "training",
+                   "evaluation"},
 }
 
 

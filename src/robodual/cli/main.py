@@ -66,17 +66,33 @@ def cmd_cache_generalist(a: argparse.Namespace) -> None:
         import torch
 
         torch.set_num_threads(a.threads)
+    from ..training.distributed import cleanup, init_distributed
+
     gdir = resolve_policy_dir(a.generalist)
-    generalist = GeneralistPolicy.from_pretrained(gdir, device=a.device).generalist
-    summary = cache_generalist(generalist, generalist_fingerprint(gdir), a.dataset, a.out, batch_size=a.batch_size)
-    print(json.dumps(summary, indent=2, default=str))
+    device = a.device
+    dist_info = None
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # under torchrun: one slice of the frames per rank
+        if device not in ("cpu", "cuda"):
+            raise ValueError(f"--device under torchrun must be cpu or cuda (one GPU per rank), got {device!r}")
+        dist_info = init_distributed(device)
+        device = str(dist_info.device)
+    try:
+        generalist = GeneralistPolicy.from_pretrained(gdir, device=device).generalist
+        summary = cache_generalist(generalist, generalist_fingerprint(gdir), a.dataset, a.out,
+                                   batch_size=a.batch_size, phrasings=a.phrasings,
+                                   progress=dist_info is None or dist_info.is_main)
+    finally:
+        cleanup()
+    if dist_info is None or dist_info.is_main:
+        print(json.dumps(summary, indent=2, default=str))
 
 
 def cmd_eval(a: argparse.Namespace) -> None:
     from ..evaluation.config import EvalConfig, run_eval
 
     info = run_eval(config_from_args(EvalConfig, a))
-    summary = {"per_task": {t: v["pc_success"] for t, v in info["per_task"].items()}, "overall": info["overall"]}
+    summary = {"per_task": {t: {k: v[k] for k in ("pc_success", "ci95", "successes", "n_episodes")}
+                            for t, v in info["per_task"].items()}, "overall": info["overall"]}
     if "runtime" in info:
         summary["runtime"] = {k: info["runtime"][k] for k in ("mode", "age_ticks", "generalist_ms", "specialist_ms")}
     print(json.dumps(summary, indent=2))
@@ -154,7 +170,8 @@ def cmd_bench_dual(a: argparse.Namespace) -> None:
 def cmd_bench_specialist(a: argparse.Namespace) -> None:
     from ..evaluation.bench import bench_specialist
 
-    res = bench_specialist(a.preset, threads=a.threads, image_size=a.image_size)
+    res = bench_specialist(a.preset, threads=a.threads, image_size=a.image_size, inference=a.inference,
+                           baseline=a.baseline)
     print(json.dumps(res, indent=2 if not a.json else None))
 
 
@@ -178,6 +195,31 @@ def cmd_export(a: argparse.Namespace) -> None:
     out = export_checkpoint(a.policy, a.out, format=a.format, instructions=instructions,
                             latent_tokens=a.latent_tokens, exporter=a.exporter)
     print(json.dumps(artefact_summary(out), indent=2))
+
+
+def cmd_experiment_run(a: argparse.Namespace) -> None:
+    from ..experiment import load_config, run_experiment
+    from ..experiment.executor import StepFailed, make_executor
+
+    if a.threads is not None and a.threads < 1:
+        raise ValueError(f"--threads must be an integer > 0, got {a.threads}")
+    cfg = load_config(a.config)
+    options = json.loads(a.executor_options) if a.executor_options else {}
+    if not isinstance(options, dict):
+        raise ValueError("--executor-options must be a JSON object")
+    executor = make_executor(a.executor, folder=os.path.join(a.out, "submitit"), **options)
+    try:
+        res = run_experiment(cfg, a.out, executor, device=a.device, threads=a.threads, report=not a.no_report)
+    except StepFailed as e:
+        print(f"robodual: error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(json.dumps({"ran": len(res["ran"]), "skipped": len(res["skipped"]), "report": res.get("report")}))
+
+
+def cmd_experiment_report(a: argparse.Namespace) -> None:
+    from ..experiment.report import write_report
+
+    print(f"report written to {write_report(a.dir)}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -224,13 +266,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     ca = sub.add_parser("cache", help="precompute model outputs")
     casub = ca.add_subparsers(dest="what", required=True, parser_class=_Parser)
-    cg = casub.add_parser("generalist", help="run the generalist once over every dataset frame and store its outputs")
+    cg = casub.add_parser("generalist", help="run the generalist once over every dataset frame (and training phrasing) and "
+                                                  "store its outputs; under torchrun each rank computes a slice")
     cg.add_argument("--generalist", required=True, help="a generalist training run or policy directory")
     cg.add_argument("--dataset", required=True)
     cg.add_argument("--out", required=True)
     cg.add_argument("--batch-size", type=int, default=32)
     cg.add_argument("--device", default="cpu")
     cg.add_argument("--threads", type=int, default=None)
+    cg.add_argument("--phrasings", choices=["all", "task"], default="all",
+                    help="records per frame: one per training phrasing of its task (all: what training with "
+                         "instruction augmentation draws from; compute and disk times the phrasings) or the "
+                         "task string only (task)")
     cg.set_defaults(fn=cmd_cache_generalist)
 
     sv = sub.add_parser("serve", help="serve a policy to a robot over a websocket (msgpack messages)")
@@ -273,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--preset", choices=["paper", "cpu"], default="paper")
     bs.add_argument("--image-size", type=int, default=None)
     bs.add_argument("--threads", type=int, default=None)
+    bs.add_argument("--inference", choices=["auto", "fast", "eager"], default="auto",
+                    help="the policy's inference path for the timed step")
+    bs.add_argument("--baseline", action="store_true", help="also time inference='eager' in the same run")
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(fn=cmd_bench_specialist)
     bg = bsub.add_parser("generalist", help="time to decode one action chunk at batch 1")
@@ -303,6 +353,24 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--exporter", choices=["dynamo", "torchscript"], default="dynamo",
                     help="torch.onnx exporter (torchscript: the legacy tracer, faster to export)")
     ex.set_defaults(fn=cmd_export)
+
+    xp = sub.add_parser("experiment", help="run a whole experiment from one config file, and report it")
+    xsub = xp.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    xr = xsub.add_parser("run", help="run every step of CONFIG not yet done (hash-addressed, resumable), then report")
+    xr.add_argument("config", help="a .toml or .yaml experiment file (see experiments/)")
+    xr.add_argument("--out", required=True, help="the experiment directory (steps/, results.json, report.html)")
+    xr.add_argument("--executor", choices=["local", "inline", "submitit"], default="local",
+                    help="local: a process per step, one at a time (default); inline: in this process; "
+                         "submitit: a cluster job per step")
+    xr.add_argument("--executor-options", default=None,
+                    help='submitit: JSON of its parameters, e.g. \'{"slurm_partition": "gpu", "timeout_min": 600}\'')
+    xr.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="overrides experiment.device")
+    xr.add_argument("--threads", type=int, default=None, help="torch threads per step (overrides experiment.threads)")
+    xr.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    xr.set_defaults(fn=cmd_experiment_run)
+    xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps")
+    xrep.add_argument("dir", help="an experiment directory")
+    xrep.set_defaults(fn=cmd_experiment_report)
     return p
 
 

@@ -165,6 +165,7 @@ def bench_dual(
         "thread_split_cost": round(summary["specialist_ms"]["p50"] / percentiles(alone)["p50"], 2),
         "age_ticks": summary["age_ticks"],
         "ticks": len(recs),
+        "tick_ms_per_tick": [round(r.tick_ms, 3) for r in recs if r.tick_ms is not None],  # for a histogram
         "generalist_outputs_used": outputs_used,
         "ticks_without_generalist_actions": summary["ticks_without_generalist_actions"],
         "generalist": {

@@ -1,0 +1,199 @@
+"""The plan of an experiment: every step (collect, subset, train generalist, cache, train
+specialist, evaluate, bench) once, each in a directory named by a hash of its inputs.
+
+A step's hash covers its kind, its parameters, the hashes of the steps it depends on, the step
+kind's format version and robodual's version; so an unchanged step keeps its directory (and is
+skipped once done), a changed one gets a new directory, and everything downstream of it too.
+How a step runs (device, threads) is not an input: a run continued on another machine reuses
+what is done. Policies that share a step (e.g. two evaluations of one training at guidance 1
+and 3) share its directory.
+
+Layout of an experiment directory::
+
+    DIR/config.json          the experiment config as parsed
+    DIR/plan.json            every step: kind, hash, directory, title, dependencies, labels
+    DIR/steps/<kind>-<hash>/ step.json (inputs), what the step writes, done.json (the marker)
+    DIR/results.json, DIR/report.html
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from .. import __version__
+from .config import ExperimentConfig, PolicySpec
+
+#: Bump a kind's version when what its step writes changes: its directories (and all downstream) are redone.
+STEP_VERSIONS = {"collect": 1, "subset": 1, "train_generalist": 1, "cache": 1, "train_specialist": 1,
+                 "eval": 1, "bench": 1}
+#: Steps that use the whole machine; the local executor runs one at a time.
+HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
+DONE_MARKER = "done.json"
+STEP_FILE = "step.json"
+
+
+@dataclass
+class Step:
+    """One unit of work.
+
+    Args:
+        kind: one of STEP_VERSIONS.
+        params: its inputs (JSON values); together with `deps` they define its hash.
+        deps: the steps it reads from, by role (e.g. {"data": subset, "generalist": train}).
+        title: one line for the progress display.
+        units: its budget in the kind's work units (episodes, optimiser steps, frames, seconds),
+            for the ETA.
+        labels: what the report calls its results (policy, size, instruction set, ...).
+    """
+
+    kind: str
+    params: dict
+    deps: dict[str, "Step"] = field(default_factory=dict)
+    title: str = ""
+    units: float = 1.0
+    labels: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.kind not in STEP_VERSIONS:
+            raise ValueError(f"step kind must be one of {sorted(STEP_VERSIONS)}, got {self.kind!r}")
+        self.hash = hashlib.sha256(json.dumps({
+            "kind": self.kind, "version": STEP_VERSIONS[self.kind], "robodual": __version__,
+            "params": self.params, "deps": {r: d.hash for r, d in sorted(self.deps.items())},
+        }, sort_keys=True, default=str).encode()).hexdigest()
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind}-{self.hash[:12]}"
+
+    def directory(self, root: Path) -> Path:
+        return Path(root) / "steps" / self.name
+
+    def is_done(self, root: Path) -> bool:
+        return (self.directory(root) / DONE_MARKER).is_file()
+
+    def spec(self) -> dict:
+        """What step.json holds: everything a runner needs, dependencies by directory name."""
+        return {"kind": self.kind, "hash": self.hash, "params": self.params, "title": self.title,
+                "deps": {r: d.name for r, d in self.deps.items()}}
+
+
+def read_done(step_dir: Path) -> dict | None:
+    """The completion marker of a step directory (None: not done)."""
+    p = Path(step_dir) / DONE_MARKER
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
+class Plan:
+    """Every step of an experiment, in an order where each follows its dependencies."""
+
+    def __init__(self, cfg: ExperimentConfig):
+        self.cfg = cfg
+        self.steps: list[Step] = []
+        self._by_hash: dict[str, Step] = {}
+        self._build()
+
+    def _add(self, step: Step, label: dict | None = None) -> Step:
+        step = self._by_hash.setdefault(step.hash, step)
+        if step not in self.steps:
+            self.steps.append(step)
+        if label is not None and label not in step.labels:
+            step.labels.append(label)
+        return step
+
+    def _build(self) -> None:
+        cfg, d = self.cfg, self.cfg.data
+        collect = self._add(Step("collect", {
+            "env": d.env, "tasks": d.tasks, "cameras": d.cameras, "image_size": d.image_size,
+            "episodes": d.episodes, "seed_start": d.seed_start, "max_episode_steps": d.max_episode_steps,
+        }, title=f"collect {d.episodes} demos x {len(d.tasks)} tasks", units=d.episodes * len(d.tasks)))
+        subsets = {n: self._add(Step("subset", {"episodes": n, "seed": d.subset_seed}, {"data": collect},
+                                     title=f"subset {n} demos/task", units=n * len(d.tasks)))
+                   for n in d.sizes}
+        trained: dict[tuple[str, int], Step] = {}
+        caches: dict[tuple[str, int, str], Step] = {}
+        by_name = {p.name: p for p in cfg.policies}
+        order = sorted(cfg.policies, key=lambda p: p.kind != "generalist")  # generalists first
+        for p in order:
+            for n in cfg.sizes_of(p):
+                label = {"policy": p.name, "size": n}
+                train = p.train_config("<dataset>", "<out>")
+                # the settings as written (a default is covered by robodual's version in the hash)
+                params = dict(p.train)
+                if p.kind == "generalist":
+                    trained[p.name, n] = self._add(Step("train_generalist", {"train": params}, {"data": subsets[n]},
+                                                        title=f"train generalist {p.name} @ {n}",
+                                                        units=train.steps), label)
+                    continue
+                deps = {"data": subsets[n]}
+                if p.kind == "dual":
+                    g = trained[p.generalist, n]
+                    # one record per training phrasing only where the policy draws phrasings
+                    phrasings = "all" if train.instruction_augmentation else "task"
+                    key = (p.generalist, n, phrasings)
+                    cache = caches.get(key) or self._add(Step(
+                        "cache", {"batch_size": 32, "phrasings": phrasings}, {"generalist": g, "data": subsets[n]},
+                        title=f"cache generalist {p.generalist} @ {n} ({phrasings} phrasings)",
+                        units=n * len(d.tasks)))
+                    caches[key] = cache
+                    deps.update(generalist=g, cache=cache)
+                trained[p.name, n] = self._add(Step("train_specialist", {"train": params}, deps,
+                                                    title=f"train {p.kind} {p.name} @ {n}", units=train.steps), label)
+        for p in cfg.policies:
+            for n in cfg.sizes_of(p):
+                for i, spec in enumerate(cfg.eval.instructions):
+                    if i > 0 and (n != d.largest or p.ablates):
+                        continue  # instruction robustness: the main policies at the largest data size
+                    self._add(self._eval_step(p, n, spec, trained[p.name, n]),
+                              {"policy": p.name, "size": n, "instructions": spec})
+        if cfg.bench.enabled:
+            b = asdict(cfg.bench)
+            del b["enabled"]
+            deps = {}
+            if cfg.bench.generalist == "trained":
+                dual = next(p for p in cfg.policies if p.kind == "dual")
+                deps = {"generalist": trained[dual.generalist, max(cfg.sizes_of(by_name[dual.generalist]))]}
+            self._add(Step("bench", b, deps, title=f"bench dual ({cfg.bench.preset} specialist, "
+                                                   f"{cfg.bench.generalist} generalist)",
+                           units=cfg.bench.seconds), {"bench": True})
+
+    def _eval_step(self, p: PolicySpec, n: int, spec: str, train: Step) -> Step:
+        cfg, e = self.cfg, self.cfg.eval
+        # videos only where the report shows them: the largest size, the first instruction set
+        videos = e.videos if n == cfg.data.largest and spec == e.instructions[0] else 0
+        params = {"env": cfg.data.env, "tasks": ",".join(cfg.data.tasks), "episodes": e.episodes, "seeds": e.seeds,
+                  "max_steps": e.max_steps, "videos": videos, "guidance_scale": p.guidance_scale}
+        path = cfg.instruction_file(spec)
+        if path is None:
+            params["instructions"] = spec
+        else:
+            try:
+                params["instructions_file"] = json.loads(path.read_text())  # its content is the input, not its name
+            except (OSError, json.JSONDecodeError) as err:
+                raise ValueError(f"experiment config: eval.instructions: cannot read the JSON file {path}: {err}") from None
+        if p.kind == "dual":
+            params.update(runtime=e.runtime, control_hz=e.control_hz, generalist_latency=e.generalist_latency)
+        return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",
+                    units=e.episodes * len(cfg.data.tasks))
+
+    def write(self, root: Path) -> None:
+        """plan.json and config.json, and each pending step's step.json."""
+        from ..atomic import atomic_write_json
+
+        root = Path(root)
+        for s in self.steps:
+            sd = s.directory(root)
+            sd.mkdir(parents=True, exist_ok=True)
+            if not (sd / STEP_FILE).is_file():
+                atomic_write_json(s.spec(), sd / STEP_FILE)
+        atomic_write_json({"steps": [{**s.spec(), "dir": s.name, "labels": s.labels, "units": s.units}
+                                     for s in self.steps]}, root / "plan.json")
+        cfg = asdict(self.cfg)
+        atomic_write_json(cfg, root / "config.json")

@@ -1,0 +1,164 @@
+"""`robodual experiment run`: plan the steps, show the plan, run what is not done (dependencies
+first, through an executor), then write the report.
+
+Progress: a table of every step (done / pending, its budget and estimated duration) at the start;
+then a bar over the steps with the running one's elapsed time and ETA, and a line per finished
+step. Durations are estimated from each step's budget (episodes, optimiser steps, frames,
+seconds) at the rate measured on finished steps of the same kind in this experiment directory.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from .config import ExperimentConfig
+from .executor import Executor, InlineExecutor, Job, StepFailed
+from .plan import Plan, Step, read_done
+
+
+def validate(cfg: ExperimentConfig) -> None:
+    """What can be checked before anything runs: the task names and the instruction sets."""
+    from ..envs import resolve_tasks
+    from ..evaluation.rollout import load_instructions
+
+    tasks = resolve_tasks(cfg.data.env, ",".join(cfg.data.tasks))
+    for spec in cfg.eval.instructions:
+        path = cfg.instruction_file(spec)
+        load_instructions(str(path) if path else spec, tasks, cfg.data.env)
+
+
+def _fmt_s(s: float | None) -> str:
+    if s is None:
+        return "?"
+    s = max(0.0, s)
+    if s < 90:
+        return f"{s:.0f}s"
+    if s < 5400:
+        return f"{s / 60:.1f}min"
+    return f"{s / 3600:.1f}h"
+
+
+class Rates:
+    """Seconds per budget unit of each step kind, from the finished steps of this plan."""
+
+    def __init__(self, plan: Plan, root: Path):
+        self.per_kind: dict[str, list[tuple[float, float]]] = {}
+        for s in plan.steps:
+            done = read_done(s.directory(root))
+            if done is not None:
+                self.add(s, done)
+
+    def add(self, step: Step, done: dict) -> None:
+        self.per_kind.setdefault(step.kind, []).append((float(step.units), float(done["elapsed_s"])))
+
+    def estimate(self, step: Step) -> float | None:
+        seen = self.per_kind.get(step.kind)
+        if not seen:
+            return None
+        units, secs = sum(u for u, _ in seen), sum(t for _, t in seen)
+        return secs / max(units, 1e-9) * step.units
+
+
+def plan_table(plan: Plan, root: Path, rates: Rates) -> str:
+    """The plan as a text table: one row per step."""
+    rows = [("#", "step", "status", "budget", "estimate", "directory")]
+    for i, s in enumerate(plan.steps, 1):
+        done = read_done(s.directory(root))
+        status = "done" if done else ("partial" if s.directory(root).exists() and any(
+            p.name not in ("step.json",) for p in s.directory(root).iterdir()) else "pending")
+        est = _fmt_s(done["elapsed_s"]) if done else _fmt_s(rates.estimate(s))
+        rows.append((str(i), s.title, status, f"{s.units:g}", est, s.name))
+    widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device: str = "auto",
+             threads: int | None = None, progress: bool = True, poll_s: float = 0.5) -> dict:
+    """Run every step of `plan` that is not done; returns {"ran": [names], "skipped": [names]}.
+
+    Steps run as soon as their dependencies are done, at most `executor.max_parallel` at once. A
+    failed step stops the run (steps already running finish) with StepFailed."""
+    root = Path(root)
+    executor = executor or InlineExecutor()
+    plan.write(root)
+    rates = Rates(plan, root)
+    out = sys.stderr
+    if progress:
+        print(plan_table(plan, root, rates), file=out, flush=True)
+    pending = [s for s in plan.steps if not s.is_done(root)]
+    skipped = [s.name for s in plan.steps if s not in pending]
+    ran: list[str] = []
+    running: dict[str, tuple[Step, Job, float]] = {}
+    bar = tqdm(total=len(plan.steps), initial=len(skipped), desc="steps", unit="step", file=out,
+               disable=not progress, dynamic_ncols=True)
+    failure: str | None = None
+    try:
+        while pending or running:
+            if failure is None:
+                for s in list(pending):
+                    if len(running) >= executor.max_parallel:
+                        break
+                    if all(d.is_done(root) for d in s.deps.values()):
+                        pending.remove(s)
+                        bar.write(f"running  {s.title}  [{s.name}]  estimate {_fmt_s(rates.estimate(s))}")
+                        running[s.name] = (s, executor.submit(s.directory(root), device, threads), time.time())
+            elif not running:
+                break
+            if not running:
+                if pending:
+                    failure = failure or f"steps {[s.name for s in pending]} wait on steps that cannot run"
+                break
+            for name, (s, job, t0) in list(running.items()):
+                if not job.done():
+                    continue
+                del running[name]
+                try:
+                    done = job.result()
+                except Exception as e:
+                    failure = failure or (str(e) if isinstance(e, StepFailed) else f"step {name} ({s.title}): {e}")
+                    bar.write(f"failed   {s.title}: {failure}")
+                    continue
+                rates.add(s, done)
+                ran.append(name)
+                bar.update(1)
+                bar.write(f"done     {s.title}  in {_fmt_s(done['elapsed_s'])} (CPU {_fmt_s(done['cpu_s'])})")
+            if running:
+                now = time.time()
+                parts = []
+                for s, _, t0 in running.values():
+                    est = rates.estimate(s)
+                    parts.append(f"{s.title}: {_fmt_s(now - t0)} elapsed, ETA {_fmt_s(None if est is None else est - (now - t0))}")
+                bar.set_postfix_str("; ".join(parts), refresh=True)
+                time.sleep(poll_s)
+    except KeyboardInterrupt:
+        for _, job, _ in running.values():
+            job.cancel()
+        raise
+    finally:
+        bar.close()
+    if failure:
+        raise StepFailed(failure)
+    return {"ran": ran, "skipped": skipped}
+
+
+def run_experiment(cfg: ExperimentConfig, out: str | Path, executor: Executor | None = None, *,
+                   device: str | None = None, threads: int | None = None, progress: bool = True,
+                   report: bool = True) -> dict:
+    """Validate, plan, run, and (by default) write results.json and report.html."""
+    validate(cfg)
+    plan = Plan(cfg)
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    res = run_plan(plan, root, executor, device=device or cfg.run.device,
+                   threads=threads if threads is not None else cfg.run.threads, progress=progress)
+    if report:
+        from .report import write_report
+
+        res["report"] = str(write_report(root))
+    return res

@@ -1,0 +1,263 @@
+"""`robodual experiment`: config validation, the hash-addressed plan, skipping and redoing steps,
+the executors (in-process, local processes, submitit's local backend) and the report."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+from experiment_fixtures import TINY_TOML, copy_experiment, tiny_experiment
+
+from robodual.experiment import Plan, load_config, parse_config, run_experiment
+from robodual.experiment.executor import InlineExecutor, LocalExecutor, StepFailed
+from robodual.experiment.plan import DONE_MARKER, read_done
+from robodual.experiment.report import write_report
+from robodual.experiment.steps import subset_episodes
+
+
+def _raw() -> dict:
+    return tomllib.loads(TINY_TOML)
+
+
+def _write(tmp_path: Path, raw: dict | None = None, text: str | None = None, name: str = "x.toml") -> Path:
+    p = tmp_path / name
+    if text is None:
+        import yaml
+
+        p = p.with_suffix(".yaml")
+        text = yaml.safe_dump(raw)
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return tiny_experiment(tmp_path_factory)
+
+
+# -- config ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("edit, message", [
+    (lambda r: r["data"].update(sizes=[1, 5]), "data.sizes must be a non-empty list of integers in [1, episodes=2]"),
+    (lambda r: r["data"].update(image_size=0), "data.image_size must be an integer > 0"),
+    (lambda r: r["eval"].update(runtime="async"), "eval.runtime must be simulated or sync"),
+    (lambda r: r["eval"].update(colour=1), "unknown setting(s) eval.colour"),
+    (lambda r: r["bench"].update(generalist="big"), "bench.generalist must be timing or trained"),
+    (lambda r: r["policy"][0].update(kind="vla"), "policy 'specialist': kind must be specialist, generalist or dual"),
+    (lambda r: r["policy"][2].update(generalist="dual"), "policy 'dual': generalist must be the name of a generalist policy"),
+    (lambda r: r["policy"][3].update(ablates="nope"), "policy 'dual-no-latents': ablates must be the name of another"),
+    (lambda r: r["policy"][0]["train"].update(steps=0), "policy 'specialist': train config: steps must be an integer > 0"),
+    (lambda r: r["policy"][0]["train"].update(dataset="x"), "policy 'specialist': train.dataset must be left out"),
+    (lambda r: r["policy"][0]["train"].update(backend="tiny"), "unknown train setting(s) ['backend']"),
+    (lambda r: r["policy"][1].update(guidance_scale=3.0), "policy 'generalist': guidance_scale must be absent"),
+    (lambda r: r["policy"][3].update(sizes=[3]), "policy 'dual-no-latents': sizes must be a subset of data.sizes"),
+    (lambda r: r.update(extra={}), "unknown section(s) ['extra']"),
+])
+def test_bad_configs_are_refused_naming_the_field(edit, message):
+    raw = _raw()
+    edit(raw)
+    with pytest.raises(ValueError) as e:
+        parse_config(raw)
+    assert message in str(e.value)
+
+
+def test_toml_and_yaml_give_the_same_plan(tmp_path):
+    a = load_config(_write(tmp_path, text=TINY_TOML))
+    b = load_config(_write(tmp_path, raw=_raw()))
+    assert [s.hash for s in Plan(a).steps] == [s.hash for s in Plan(b).steps]
+
+
+def test_the_cli_reports_a_bad_config_in_one_line(tmp_path, capsys):
+    from robodual.cli.main import main
+
+    raw = _raw()
+    raw["data"]["tasks"] = ["no-such-task"]
+    out = tmp_path / "out"
+    assert main(["experiment", "run", str(_write(tmp_path, raw=raw)), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("robodual: error:") and "no-such-task" in err[0]
+    assert not (out / "steps").exists()  # nothing was written
+    assert main(["experiment", "report", str(tmp_path / "nothing")]) == 2
+
+
+# -- the plan --------------------------------------------------------------------------------------
+def test_the_plan_shares_steps_and_hashes_only_inputs():
+    cfg = parse_config(_raw())
+    plan = Plan(cfg)
+    kinds = [s.kind for s in plan.steps]
+    assert kinds.count("collect") == 1 and kinds.count("subset") == 2 and kinds.count("train_generalist") == 2
+    assert kinds.count("cache") == 2  # one per generalist and size, shared by both dual policies
+    # 3 policies at 2 sizes + the ablation at 1; heldout at the largest size, not for the ablation: 7 + 3
+    assert kinds.count("train_specialist") == 5 and kinds.count("eval") == 10 and kinds.count("bench") == 1
+    for s in plan.steps:  # dependencies come first
+        assert all(plan.steps.index(d) < plan.steps.index(s) for d in s.deps.values())
+    # execution settings are not inputs; a budget is, and only for its policy's steps
+    raw = _raw()
+    raw["experiment"].update(threads=2, device="cuda")
+    assert [s.hash for s in Plan(parse_config(raw)).steps] == [s.hash for s in plan.steps]
+    raw["policy"][0]["train"]["steps"] = 3
+    changed = {s.title for s, t in zip(plan.steps, Plan(parse_config(raw)).steps) if s.hash != t.hash}
+    assert changed == {"train specialist specialist @ 1", "train specialist specialist @ 2",
+                       "eval specialist @ 1 (train)", "eval specialist @ 2 (train)", "eval specialist @ 2 (heldout)"}
+    # a guidance-only variant shares its training with the policy it varies
+    raw = _raw()
+    raw["policy"].append({**raw["policy"][2], "name": "dual-g1", "ablates": "dual", "guidance_scale": 1.0, "sizes": [2]})
+    plan2 = Plan(parse_config(raw))
+    assert len([s for s in plan2.steps if s.kind == "train_specialist"]) == 5
+    assert len([s for s in plan2.steps if s.kind == "eval"]) == 10 + 1
+
+
+def test_subsets_are_nested_and_fixed_by_the_seed():
+    class FakeDataset:  # the two attributes and the one method subset_episodes reads
+        tasks = ["a", "b"]
+        episodes = [{"episode_index": i} for i in range(12)]
+
+        def episode_frames(self, i, keys):
+            return {"task_index": [i % 2]}
+
+    ds = FakeDataset()
+    small, big = subset_episodes(ds, 2, 0), subset_episodes(ds, 5, 0)
+    assert len(small) == 4 and len(big) == 10 and set(small) <= set(big)
+    assert subset_episodes(ds, 5, 0) == big and subset_episodes(ds, 5, 1) != big
+    with pytest.raises(ValueError, match="fewer than 7"):
+        subset_episodes(ds, 7, 0)
+
+
+# -- running ---------------------------------------------------------------------------------------
+def test_the_tiny_experiment_runs_end_to_end(tiny):
+    cfg_path, root, res = tiny
+    plan = Plan(load_config(cfg_path))
+    assert len(res["ran"]) == len(plan.steps) and not res["skipped"]
+    for s in plan.steps:
+        done = read_done(s.directory(root))
+        assert done is not None and done["hash"] == s.hash and done["elapsed_s"] > 0
+    results = json.loads((root / "results.json").read_text())
+    rows = [r for r in results["success"] if r["task"] == "handle-press"]
+    assert {(r["policy"], r["size"], r["instructions"]) for r in rows} >= {
+        ("specialist", 1, "train"), ("dual", 2, "heldout"), ("dual-no-latents", 2, "train")}
+    assert all(r["n"] == 1 and 0 <= r["ci95"][0] <= r["pc_success"] <= r["ci95"][1] <= 100 for r in rows)
+    # the report's success numbers are the evaluation's own
+    info = json.loads(next((root / "steps").glob("eval-*/eval/eval_info.json")).read_text())
+    assert info["per_task"]["handle-press"]["n_episodes"] == 1
+    assert results["bench"]["tick_ms_per_tick"] and results["claims"]["C3"]["measured"]
+    assert set(results["claims"]) == {"C1", "C2", "C3", "C4"} and results["claims"]["C4"]["ablations"]
+    assert results["cpu_time_s"] > 0 and results["machine"]["torch"]
+    videos = [r["video"] for r in rows if r["video"]]
+    assert len(videos) == 4 and all((root / v).is_file() for v in videos)  # largest size, train set only
+
+
+def test_a_rerun_skips_every_step(tiny, tmp_path):
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    res = run_experiment(load_config(cfg_path), root, InlineExecutor(), progress=False, report=False)
+    assert res["ran"] == [] and len(res["skipped"]) == len(Plan(load_config(cfg_path)).steps)
+
+
+def test_a_changed_budget_reruns_only_that_policys_steps(tiny, tmp_path):
+    _, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    raw = _raw()
+    raw["policy"][3]["train"]["steps"] = 3
+    cfg = parse_config(raw)
+    res = run_experiment(cfg, root, InlineExecutor(), progress=False, report=False)
+    titles = sorted(s.title for s in Plan(cfg).steps if s.name in res["ran"])
+    assert titles == ["eval dual-no-latents @ 2 (train)", "train dual dual-no-latents @ 2"]
+    train = next(s for s in Plan(cfg).steps if s.title == "train dual dual-no-latents @ 2")
+    summary = json.loads((train.directory(root) / "run" / "train_summary.json").read_text())
+    assert summary["steps"] == 3
+
+
+def test_a_killed_step_is_redone_and_its_dependents_kept(tiny, tmp_path):
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    plan = Plan(load_config(cfg_path))
+    killed = next(s for s in plan.steps if s.title == "train specialist specialist @ 2")
+    (killed.directory(root) / DONE_MARKER).unlink()  # as a kill before the marker leaves it
+    ev = next(s for s in plan.steps if s.title == "eval specialist @ 2 (train)")
+    shutil_rmtree(ev.directory(root) / "eval")
+    (ev.directory(root) / DONE_MARKER).unlink()
+    res = run_experiment(load_config(cfg_path), root, InlineExecutor(), progress=False, report=False)
+    assert sorted(res["ran"]) == sorted([killed.name, ev.name])
+    assert read_done(killed.directory(root)) and (ev.directory(root) / "eval" / "eval_info.json").is_file()
+
+
+def shutil_rmtree(p: Path) -> None:
+    import shutil
+
+    shutil.rmtree(p)
+
+
+def test_the_local_executor_runs_steps_in_processes_and_reports_failures(tiny, tmp_path):
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    plan = Plan(load_config(cfg_path))
+    sub = next(s for s in plan.steps if s.kind == "subset" and s.params["episodes"] == 1)
+    (sub.directory(root) / DONE_MARKER).unlink()
+    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False)
+    assert res["ran"] == [sub.name] and (sub.directory(root) / "log.txt").is_file()
+    # a step that fails: its error line comes back, the marker stays absent
+    (sub.directory(root) / DONE_MARKER).unlink()
+    spec = json.loads((sub.directory(root) / "step.json").read_text())
+    spec["params"]["episodes"] = 5
+    (sub.directory(root) / "step.json").write_text(json.dumps(spec))
+    with pytest.raises(StepFailed, match="fewer than 5"):
+        run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False)
+    assert read_done(sub.directory(root)) is None
+
+
+def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):
+    pytest.importorskip("submitit")
+    from robodual.experiment.executor_submitit import SubmititExecutor
+
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    plan = Plan(load_config(cfg_path))
+    sub = next(s for s in plan.steps if s.kind == "subset" and s.params["episodes"] == 1)
+    (sub.directory(root) / DONE_MARKER).unlink()
+    ex = SubmititExecutor(tmp_path / "submitit", cluster="local", timeout_min=5)
+    res = run_experiment(load_config(cfg_path), root, ex, progress=False, report=False)
+    assert res["ran"] == [sub.name] and read_done(sub.directory(root))["kind"] == "subset"
+    assert list((tmp_path / "submitit").iterdir())  # submitit's job files
+
+
+def test_the_report_is_self_contained(tiny):
+    _, root, _ = tiny
+    page = write_report(root).read_text()
+    for heading in ("Claims", "Success per policy and task", "Data efficiency", "Ablations", "Paraphrase robustness",
+                    "Control rate and latency", "First episodes", "Configuration", "Machine and cost"):
+        assert f"<h2>{heading}</h2>" in page
+    assert "http://" not in page and "https://" not in page and "<script" not in page
+    assert page.count("data:image/png;base64,") >= 3 and page.count("data:image/gif;base64,") == 4
+
+
+def _claims_of(rates: dict[tuple[str, int], tuple[float, float, float]], bench_ratio: float = 5.0) -> dict:
+    from robodual.experiment.results import claims
+
+    kinds = {"spec": "specialist", "gen": "generalist", "dual": "dual", "dual-noact": "dual"}
+    policies = [{"name": n, "kind": k, "ablates": "dual" if n == "dual-noact" else None, "label": n}
+                for n, k in kinds.items()]
+    success = [{"policy": p, "size": n, "task": "overall", "instructions": "train", "pc_success": pc,
+                "ci95": [lo, hi]} for (p, n), (pc, lo, hi) in rates.items()]
+    res = {"sizes": sorted({n for _, n in rates}), "config": {"policies": policies}, "success": success,
+           "instructions": ["train"], "bench": {"control_hz": 20.0, "generalist_only_hz": 20.0 / bench_ratio,
+                                                "ratio": bench_ratio}}
+    return claims(res)
+
+
+def test_claim_verdicts_say_within_noise_when_intervals_overlap():
+    sep = {("spec", 30): (50, 40, 60), ("gen", 30): (20, 12, 30), ("dual", 30): (85, 76, 91),
+           ("dual-noact", 30): (60, 50, 70), ("spec", 3): (10, 5, 19), ("gen", 3): (5, 2, 12),
+           ("dual", 3): (70, 59, 79), ("dual-noact", 3): (60, 50, 70)}
+    c = _claims_of(sep)
+    assert [c[k]["verdict"] for k in ("C1", "C2", "C3", "C4")] == ["holds", "holds", "holds", "holds"]
+    close = {**sep, ("dual", 30): (55, 44, 65), ("dual", 3): (15, 8, 25)}
+    c = _claims_of(close, bench_ratio=2.0)
+    assert c["C1"]["verdict"] == "within noise"      # dual ahead, intervals overlap specialist-only
+    assert c["C2"]["verdict"] == "within noise"
+    assert c["C3"]["verdict"] == "does not hold"     # a measured rate below the paper's 3.8x
+    assert c["C4"]["verdict"] == "within noise"      # the ablation beats dual, within noise
+    worse = {**sep, ("dual", 30): (20, 12, 30), ("dual-noact", 30): (60, 50, 70)}
+    c = _claims_of(worse)
+    assert c["C1"]["verdict"] == "does not hold"     # specialist-only measurably better
+    assert c["C4"]["verdict"] == "does not hold"     # an ablation measurably better than dual
