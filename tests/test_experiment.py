@@ -261,3 +261,15 @@ def test_claim_verdicts_say_within_noise_when_intervals_overlap():
     c = _claims_of(worse)
     assert c["C1"]["verdict"] == "does not hold"     # specialist-only measurably better
     assert c["C4"]["verdict"] == "does not hold"     # an ablation measurably better than dual
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "experiments").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_every_shipped_experiment_config_parses_and_plans(path):
+    from robodual.experiment.config import load_config
+    from robodual.experiment.plan import Plan
+
+    plan = Plan(load_config(path))
+    kinds = {s.kind for s in plan.steps}
+    assert {"collect", "subset", "eval"} <= kinds
+    assert len({s.hash for s in plan.steps}) == len(plan.steps)  # no two steps share a directory
