@@ -273,3 +273,31 @@ def test_every_shipped_experiment_config_parses_and_plans(path):
     kinds = {s.kind for s in plan.steps}
     assert {"collect", "subset", "eval"} <= kinds
     assert len({s.hash for s in plan.steps}) == len(plan.steps)  # no two steps share a directory
+
+
+def test_opposite_runs_only_with_the_paraphrase_sets_and_is_reported(tmp_path):
+    from robodual.experiment.report import _opposite_html
+
+    raw = tomllib.loads(TINY_TOML)
+    raw["data"]["tasks"] = ["drawer-open", "handle-press"]
+    raw["eval"]["instructions"] = ["train", "heldout"]
+    raw["eval"]["opposite"] = True
+    plan = Plan(parse_config(raw))
+    evals = [s for s in plan.steps if s.kind == "eval"]
+    assert {s.params["instructions"]: s.params.get("opposite", False) for s in evals} == {"train": False, "heldout": True}
+    base = dict(raw["eval"], opposite=False)
+    plain = Plan(parse_config({**raw, "eval": base}))
+    same = {s.hash for s in plain.steps if s.kind == "eval" and s.params["instructions"] == "train"}
+    assert same == {s.hash for s in evals if s.params["instructions"] == "train"}  # other hashes unchanged
+    for bad in ({"instructions": ["train"]}, {"tasks": ["handle-press"]}):
+        r = tomllib.loads(TINY_TOML)
+        r["eval"].update(opposite=True, instructions=bad.get("instructions", ["train", "heldout"]))
+        r["data"]["tasks"] = bad.get("tasks", r["data"]["tasks"])
+        with pytest.raises(ValueError, match="eval.opposite"):
+            parse_config(r)
+    rows = [{"policy": "spec", "size": 2, "instructions": "heldout", "scene": sc, "instructed_task": "x",
+             "n": 4, "opposite": k, "pc_opposite": 25.0 * k, "ci95": [0.0, 60.0]} for sc, k in
+            (("drawer-close", 1), ("overall", 1))]
+    page = _opposite_html({"opposite": rows})
+    assert "drawer-close scene" in page and "25.0%" in page and "1/4" in page
+    assert _opposite_html({"opposite": []}) == ""

@@ -156,6 +156,10 @@ class EvalSpec:
         runtime: dual policies: "simulated" (asynchronous on simulated time) or "sync".
         control_hz: dual policies: the control rate of simulated time.
         generalist_latency: dual, simulated: a fixed generalist latency in seconds (None: measured).
+        opposite: with the instruction sets after the first (the paraphrase sets), also run each
+            shared-scene task's scene (drawer, door, window open/close) with its opposite task's
+            instructions of that set, and report how often the policy did the scene's task instead
+            (`robodual eval --opposite`); needs a task with an opposite in [data].tasks.
     """
 
     episodes: int = 20
@@ -166,9 +170,12 @@ class EvalSpec:
     runtime: str = "simulated"
     control_hz: float = 20.0
     generalist_latency: float | None = None
+    opposite: bool = False
 
     def __post_init__(self) -> None:
         w = "eval."
+        if not isinstance(self.opposite, bool):
+            _fail(w, "opposite", "true or false", self.opposite)
         if not (_is_int(self.episodes) and self.episodes > 0):
             _fail(w, "episodes", "an integer > 0", self.episodes)
         if not (_is_int(self.seed_start) and self.seed_start >= 0):
@@ -346,6 +353,15 @@ class ExperimentConfig:
             if p.generalist is not None and not set(self.sizes_of(p)) <= set(self.sizes_of(by[p.generalist])):
                 _fail(w, "sizes", f"sizes its generalist {p.generalist!r} is trained at "
                       f"{self.sizes_of(by[p.generalist])}", self.sizes_of(p))
+        if self.eval.opposite:
+            from ..evaluation.robustness import opposite_task
+
+            if len(self.eval.instructions) < 2:
+                _fail("eval.", "opposite", "false with one instruction set (it runs with the paraphrase sets)",
+                      self.eval.opposite)
+            if not any(opposite_task(self.data.env, t) for t in self.data.tasks):
+                _fail("eval.", "opposite", f"false: none of data.tasks {self.data.tasks} shares its scene with an "
+                      "opposite task", self.eval.opposite)
         if self.bench.enabled and self.bench.generalist == "trained" and not any(p.kind == "dual" for p in self.policies):
             _fail("bench.", "generalist", "timing when no policy is dual", self.bench.generalist)
 

@@ -180,6 +180,8 @@ class Plan:
                 raise ValueError(f"experiment config: eval.instructions: cannot read the JSON file {path}: {err}") from None
         if p.kind == "dual":
             params.update(runtime=e.runtime, control_hz=e.control_hz, generalist_latency=e.generalist_latency)
+        if e.opposite and spec != e.instructions[0]:
+            params["opposite"] = True  # set only when on: the other evaluations keep their hashes
         return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",
                     units=e.episodes * len(cfg.data.tasks))
 

@@ -205,8 +205,30 @@ def _robustness_html(res: dict) -> str:
         cells = [cell(res, p["name"], size, "overall", s) for s in sets]
         if any(c is not None for c in cells):
             rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(_pc(c) for c in cells)}</tr>")
-    return (f"<p>Overall success at {size} demonstrations per task, per instruction set.</p>"
-            + _table(["policy"] + sets, rows))
+    out = (f"<p>Overall success at {size} demonstrations per task, per instruction set.</p>"
+           + _table(["policy"] + sets, rows))
+    return out + _opposite_html(res)
+
+
+def _opposite_html(res: dict) -> str:
+    """How often a shared scene told its opposite task's instructions got the scene's task done."""
+    rows_in = res.get("opposite") or []
+    if not rows_in:
+        return ""
+    scenes = list(dict.fromkeys(r["scene"] for r in rows_in))
+    rows = []
+    for key in dict.fromkeys((r["policy"], r["size"], r["instructions"]) for r in rows_in):
+        by = {r["scene"]: r for r in rows_in if (r["policy"], r["size"], r["instructions"]) == key}
+        cells = "".join(
+            (f'<td>{by[sc]["pc_opposite"]:.1f}% <span class="ci">[{by[sc]["ci95"][0]:.1f}, {by[sc]["ci95"][1]:.1f}]'
+             f'</span> <span class="n">{by[sc]["opposite"]}/{by[sc]["n"]}</span></td>') if sc in by
+            else '<td class="na">-</td>' for sc in scenes)
+        rows.append(f"<tr><th>{html.escape(key[0])}</th><td>{html.escape(str(key[2]))}</td>{cells}</tr>")
+    head = ["policy", "instructions"] + [s if s == "overall" else f"{s} scene" for s in scenes]
+    return ("<h3>Doing the opposite task</h3><p>Each shared scene (the drawer, door or window that one "
+            "task opens and the other closes) run with its opposite task's instructions: how often the "
+            "policy did the scene's task instead of what it was told (lower is better).</p>"
+            + _table(head, rows))
 
 
 def _bench_html(res: dict) -> str:

@@ -39,7 +39,7 @@ def gather(root: Path) -> dict:
     steps_root = root / "steps"
     kinds = {p["name"]: p["kind"] for p in config["policies"]}
     ablates = {p["name"]: p["ablates"] for p in config["policies"]}
-    success, steps, bench, missing = [], [], None, []
+    success, opposite, steps, bench, missing = [], [], [], None, []
     for s in plan["steps"]:
         done = read_done(steps_root / s["dir"])
         if done is None:
@@ -61,6 +61,15 @@ def gather(root: Path) -> dict:
                         "ci95": v["ci95"],
                         "video": str((info_path.parent / video).relative_to(root)) if video else None,
                     })
+                if info.get("opposite"):  # shared scenes told the opposite task (eval.opposite)
+                    o = info["opposite"]
+                    for scene, v in [*o["per_scene"].items(), ("overall", o["overall"])]:
+                        opposite.append({
+                            "policy": label["policy"], "kind": kinds[label["policy"]], "size": label["size"],
+                            "instructions": label["instructions"], "scene": scene,
+                            "instructed_task": v.get("instructed_task"), "n": v["n"], "opposite": v["opposite"],
+                            "pc_opposite": v["pc_opposite"], "ci95": v["ci95"],
+                        })
         elif s["kind"] == "bench":
             bench = _load_json(steps_root / done["outputs"]["bench"])
     import torch
@@ -76,7 +85,7 @@ def gather(root: Path) -> dict:
         "cpu_time_s": round(sum(s["cpu_s"] for s in steps), 1),
         "wall_time_s": round(sum(s["elapsed_s"] for s in steps), 1),
         "sizes": config["data"]["sizes"], "tasks": _task_order(success),
-        "instructions": config["eval"]["instructions"], "success": success, "bench": bench,
+        "instructions": config["eval"]["instructions"], "success": success, "opposite": opposite, "bench": bench,
     }
     res["claims"] = claims(res)
     return res
