@@ -155,3 +155,28 @@ def phrasings_hash(phrasings: dict[str, list[str]]) -> str:
 def records_per_frame(phrasings: dict[str, list[str]]) -> int:
     """V: the most phrasings of any task (records per frame of a cache holding ``phrasings``)."""
     return max((len(p) for p in phrasings.values()), default=1)
+
+
+class CacheInfoFields:
+    """The cache_info.json fields the reader and the writer both expose (from `self.info`)."""
+
+    info: dict
+
+    @property
+    def total_frames(self) -> int:
+        return int(self.info["total_frames"])
+
+    @property
+    def records_per_frame(self) -> int:
+        """V: records per frame (1 for a cache of the task strings only)."""
+        return int(self.info["records_per_frame"])
+
+    @property
+    def total_records(self) -> int:
+        return int(self.info["total_records"])
+
+    @property
+    def phrasings(self) -> dict[str, list[str]] | None:
+        """{task: [phrasing, ...]} the records were computed for, the task string first (None: a
+        format-1 cache, task strings only)."""
+        return self.info["phrasings"]

@@ -18,7 +18,15 @@ import numpy as np
 import torch
 
 from ...records import GeneralistOutput
-from .format import INFO_NAME, LATENT_DTYPES, TENSORS, dataset_fingerprint, describe_mismatch, load_info
+from .format import (
+    INFO_NAME,
+    LATENT_DTYPES,
+    TENSORS,
+    CacheInfoFields,
+    dataset_fingerprint,
+    describe_mismatch,
+    load_info,
+)
 
 _ST_DTYPES = {
     "F16": np.float16, "F32": np.float32, "F64": np.float64, "BOOL": np.bool_,
@@ -66,7 +74,7 @@ class _Shard:
             pass
 
 
-class GeneralistCache:
+class GeneralistCache(CacheInfoFields):
     """Reads a generalist cache: batches of records for arbitrary global frame indices.
 
     ``get(indices)`` -> :class:`GeneralistOutput` with actions (B, k_g, A) float32, latents
@@ -108,25 +116,6 @@ class GeneralistCache:
     def num_frames(self) -> int:
         """Frames whose every record is present (all of the dataset's once complete)."""
         return self.num_records // self.records_per_frame
-
-    @property
-    def total_frames(self) -> int:
-        return int(self.info["total_frames"])
-
-    @property
-    def records_per_frame(self) -> int:
-        """V: records per frame (1 for a cache of the task strings only)."""
-        return int(self.info["records_per_frame"])
-
-    @property
-    def total_records(self) -> int:
-        return int(self.info["total_records"])
-
-    @property
-    def phrasings(self) -> dict[str, list[str]] | None:
-        """{task: [phrasing, ...]} the records were computed for, the task string first (None: a
-        format-1 cache, task strings only)."""
-        return self.info["phrasings"]
 
     @property
     def complete(self) -> bool:

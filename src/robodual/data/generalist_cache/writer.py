@@ -26,6 +26,7 @@ from .format import (
     LATENT_DTYPES,
     SHARD_PATTERN,
     SHARD_RE,
+    CacheInfoFields,
     cache_phrasings,
     canonical_json,
     dataset_fingerprint,
@@ -49,7 +50,7 @@ def _to_numpy(x, what: str) -> np.ndarray:
     raise TypeError(f"{what} must be a torch.Tensor or numpy array, got {type(x).__name__}")
 
 
-class GeneralistCacheWriter:
+class GeneralistCacheWriter(CacheInfoFields):
     """Appends generalist outputs, record after record in order, as committed shards.
 
     ``GeneralistCacheWriter(path, generalist_fingerprint=..., dataset=...)`` opens (or creates) the
@@ -200,22 +201,6 @@ class GeneralistCacheWriter:
                 p.unlink()
 
     # -- state -----------------------------------------------------------------------------------
-    @property
-    def total_frames(self) -> int:
-        return int(self.info["total_frames"])
-
-    @property
-    def records_per_frame(self) -> int:
-        return int(self.info["records_per_frame"])
-
-    @property
-    def total_records(self) -> int:
-        return int(self.info["total_records"])
-
-    @property
-    def phrasings(self) -> dict[str, list[str]]:
-        return self.info["phrasings"]
-
     @property
     def committed_records(self) -> int:
         return int(self.info["shards"][-1]["stop"]) if self.info["shards"] else 0
