@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--dtype", choices=DTYPES, default="float32")
     ap.add_argument("--baseline", action="store_true", help='also time inference="eager" (the plain module code)')
-    ap.add_argument("--inference", choices=["auto", "fast", "eager"], default="auto",
+    ap.add_argument("--inference", choices=["auto", "fast", "eager", "ort"], default="auto",
                     help="the policy's inference path for the timed step")
     ap.add_argument("--no-flops", action="store_true", help="skip the FLOP count and the matmul peak")
     ap.add_argument("--json", action="store_true", help="print the full result as JSON")

@@ -63,7 +63,9 @@ def test_bench_cpu_preset_returns_sane_numbers():
     for k in ("step_ms", "step_ms_p90", "encode_ms", "sensor_ms", "denoise_ms"):
         assert 0 < r[k] < 60_000, (k, r[k])
     assert r["step_ms_p90"] >= r["step_ms"] and r["sensor_ms"] <= r["encode_ms"] * 1.5
-    assert r["inference"] == "fast"  # the policy's default "auto" covers the cpu preset
+    # the policy's default "auto" runs the cpu preset as one ONNX graph, the fast path timed beside it
+    assert r["inference"] == "ort" and r["parts_inference"] == "fast"
+    assert r["fast_step_ms"] > 0 and r["speedup_vs_fast"] == pytest.approx(r["fast_step_ms"] / r["step_ms"])
 
 
 def test_bench_options():
@@ -71,6 +73,7 @@ def test_bench_options():
     r = bench_specialist("cpu", image_size=32, cameras=2, threads=1, repeats=1, warmup=0, dtype="bfloat16", baseline=True)
     assert torch.get_num_threads() == before  # restored
     assert r["threads"] == 1 and r["image_size"] == 32 and r["cameras"] == 2 and r["dtype"] == "bfloat16"
+    assert r["inference"] == "fast" and "fast_step_ms" not in r  # the graph takes float32 only
     assert len([k for k in r["params_breakdown"] if k.startswith("encoder[")]) == 2
     assert 0 <= r["precision_check"]["max_abs_err"] < 0.5
     assert r["baseline_step_ms"] > 0 and r["speedup_vs_baseline"] > 0
@@ -111,7 +114,7 @@ def test_count_flops_counts_matmuls_and_the_bench_reports_flops_and_peak():
     kw = dict(image_size=32, threads=1, repeats=1, warmup=0)
     r8 = bench_specialist("cpu", inference="eager", **kw)
     r16 = bench_specialist("cpu", overrides={"chunk_size": 16}, **kw)
-    assert r8["inference"] == "eager" and r16["inference"] == "fast"
+    assert r8["inference"] == "eager" and r16["inference"] == "ort"
     assert r8["chunk_size"] == 8 and r16["chunk_size"] == 16
     # the denoiser's matmuls grow with k_s; the encoders do not
     assert 0 < r8["step_flops"] < r16["step_flops"] < 2 * r8["step_flops"]
@@ -192,8 +195,11 @@ def test_fast_sampling_matches_reference_and_returns_a_normal_tensor(spacing):
     a = sample(model, sched, cond, noise=noise, inference="fast")
     b = sample(model, sched, cond, noise=noise, inference="eager")
     torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
-    assert torch.equal(sample(model, sched, cond, noise=noise), a)  # "auto" takes the fast path here
-    for x in (a, b):
+    assert torch.equal(sample(model, sched, cond, noise=noise, inference="auto"),
+                       sample(model, sched, cond, noise=noise, inference="ort"))  # "auto" runs the graph here
+    c = sample(model, sched, cond, noise=noise, inference="ort")
+    torch.testing.assert_close(c, b, rtol=0, atol=1e-4)
+    for x in (a, b, c):
         assert not x.is_inference()
         x += 1  # callers may modify it in place
 

@@ -26,8 +26,14 @@ def faulty(dual, fault, at_call=2, slow_s=0.0, once_file=None):
 
 
 def process_runtime(dual, spec, staleness_limit=10_000, **kw):
-    """The tiny dual policy at 50 Hz with its generalist in a worker built from `spec`, ready."""
-    rt = make_runtime(from_pretrained(dual["dual"]), "process", control_hz=50, first_output_timeout_s=120,
+    """The tiny dual policy at 50 Hz with its generalist in a worker built from `spec`, ready.
+
+    The specialist samples on the fast path: these tests drive control for fixed wall-clock
+    windows, and the default graph path's one-time export on the first tick (seconds; `robodual
+    serve` does it in its warm-up) would take most of a window."""
+    policy = from_pretrained(dual["dual"])
+    policy.specialist.inference = "fast"
+    rt = make_runtime(policy, "process", control_hz=50, first_output_timeout_s=120,
                       staleness_limit=staleness_limit, worker_spec=spec, **kw)
     rt.channel.wait_ready(120)
     return rt

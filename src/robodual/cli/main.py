@@ -311,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.set_defaults(fn=cmd_serve)
 
     e = sub.add_parser("eval", help="roll out a policy in simulation")
-    add_config_args(e, EvalConfig, choices={"runtime": ["simulated", "sync"]})
+    add_config_args(e, EvalConfig, choices={"runtime": ["simulated", "sync"],
+                                            "inference": ["auto", "ort", "fast", "eager"]})
     e.set_defaults(fn=cmd_eval)
 
     b = sub.add_parser("bench", help="measure speed")
@@ -320,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--preset", choices=["paper", "cpu"], default="paper")
     bs.add_argument("--image-size", type=int, default=None)
     bs.add_argument("--threads", type=int, default=None)
-    bs.add_argument("--inference", choices=["auto", "fast", "eager"], default="auto",
+    bs.add_argument("--inference", choices=["auto", "fast", "eager", "ort"], default="auto",
                     help="the policy's inference path for the timed step")
     bs.add_argument("--baseline", action="store_true", help="also time inference='eager' in the same run")
     bs.add_argument("--json", action="store_true")

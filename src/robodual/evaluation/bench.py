@@ -97,14 +97,17 @@ def bench_specialist(
     precision: `precision_check` reports the deviation of sampled chunks from float32). baseline=True also times the plain
     module code (`sample(..., inference="eager")`: no inference fast paths, the scheduler's own
     `step`) in the same process; "inference" says which path the timed step took. inference
-    ("auto" | "fast" | "eager") is the policy's `inference` for the timed step. flops=True counts
+    ("auto" | "fast" | "eager" | "ort") is the policy's `inference` for the timed step; when the
+    step runs the ONNX graph ("ort", auto's choice on a CPU with onnxruntime) the fast path's step
+    is timed beside it (fast_step_ms, speedup_vs_fast) and the parts are the fast path's. flops=True counts
     the step's FLOPs (`step_flops`) and measures this machine's matmul peak at the step's dtype
     (`peak`) in the same run: `peak_fraction` is step_flops / step time / peak. overrides: further
     SpecialistConfig fields of the preset (e.g. {"chunk_size": 16}).
 
     Returned keys: step_ms (median) / step_ms_p90 of the whole control step; encode_ms (uint8 ->
     float, sensor encoders + resamplers, condition tokens and cross-attention K/V of both
-    branches) of which sensor_ms is the image part; denoise_ms (the DDIM loop with guidance);
+    branches) of which sensor_ms is the image part; denoise_ms (the DDIM loop with guidance),
+    both on `parts_inference`; "inference" is the path the step took;
     plus the configuration, parameter counts and environment.
     """
     if dtype not in DTYPES:
@@ -150,9 +153,15 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, infere
     def step():  # == SpecialistPolicy.predict_chunk(build_condition(...))
         return policy.predict_chunk(condition(), generator=noise_gen)
 
-    # the path predict_chunk takes (the policy's `inference`, "auto" by default), for the parts too
-    fast = _diffusion.use_fast_path(model, policy.scheduler, getattr(policy, "inference", "auto"))
+    # the path predict_chunk takes (the policy's `inference`, "auto" by default). The parts are
+    # timed on the module-level path under it ("fast" under the "ort" graph, which has no parts).
+    step_path = _diffusion.resolve_inference(model, policy.scheduler, getattr(policy, "inference", "auto"), condition())
+    fast = step_path in ("fast", "ort")
     path = "fast" if fast else "eager"
+
+    def fast_step():  # the same step through specialist/inference.py, beside the graph
+        with torch.inference_mode():
+            return _diffusion.sample(model, policy.scheduler, condition(), noise_gen, inference="fast")
 
     def encode():
         with torch.inference_mode():
@@ -176,6 +185,8 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, infere
         return policy.stats["action"].unnormalize(x.float())
 
     fns = {"step": step, "encode": encode, "sensor": sensors, "denoise": denoise}
+    if step_path == "ort":
+        fns["fast_step"] = fast_step
     if baseline:
         fns["baseline_step"] = reference_step
     for _ in range(warmup):
@@ -208,7 +219,8 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, infere
         "chunk_size": cfg.chunk_size,
         "threads": torch.get_num_threads(),
         "dtype": dtype,
-        "inference": path,
+        "inference": step_path,
+        "parts_inference": path,
         "repeats": repeats,
         "warmup": warmup,
         "torch_version": torch.__version__,
@@ -220,7 +232,7 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, infere
     if flops:
         def eager_step():  # reference_step outside inference mode (FlopCounterMode tracks modules by autograd)
             cond = condition()
-            enc, guide = _diffusion._encode(model, cond, None, False)
+            enc, guide = _diffusion.encode_branches(model, cond, None, False)
             x = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=noise_gen, dtype=enc.cond_vec.dtype)
             return _diffusion._denoise(model, policy.scheduler, enc, x, guide, None, None, noise_gen, False)
 
@@ -231,6 +243,9 @@ def _bench(preset, image_size, cameras, repeats, warmup, dtype, baseline, infere
         out["step_gflops_per_s"] = achieved
         out["peak"] = peak
         out["peak_fraction"] = achieved / peak["gflops_per_s"]
+    if step_path == "ort":
+        out["fast_step_ms"] = statistics.median(times["fast_step"])
+        out["speedup_vs_fast"] = out["fast_step_ms"] / out["step_ms"]
     if baseline:
         b = statistics.median(times["baseline_step"])
         out["baseline_step_ms"] = b

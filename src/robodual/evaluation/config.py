@@ -37,6 +37,9 @@ class EvalConfig:
             after the other). Every episode's scene and sampling noise come from its seed alone,
             so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
+        inference: how the specialist samples: "auto" (default: the ONNX graph on a CPU with
+            onnxruntime, else the fast path), "ort", "fast" or "eager" (see
+            `specialist.diffusion.sample`); eval_info.json records it.
         replan_every: generalist-only: actions executed of each chunk (1 = re-plan every step).
         runtime: dual policies: "simulated" (default: the generalist asynchronous on simulated time,
             its outputs arriving after their measured latency) or "sync" (the paper's blocking loop).
@@ -64,6 +67,7 @@ class EvalConfig:
     video_camera: str | None = None
     num_envs: int = 1
     guidance_scale: float | None = None
+    inference: str = "auto"
     replan_every: int | None = None
     runtime: str | None = None
     control_hz: float = 20.0
@@ -87,6 +91,9 @@ class EvalConfig:
         need(self.max_steps is None or self.max_steps > 0, "max_steps", "> 0")
         need(self.guidance_scale is None or (math.isfinite(self.guidance_scale) and self.guidance_scale >= 0),
              "guidance_scale", "a finite number >= 0")
+        from ..specialist.diffusion import INFERENCE_MODES
+
+        need(self.inference in INFERENCE_MODES, "inference", " or ".join(repr(m) for m in INFERENCE_MODES))
         need(self.runtime in (None, "simulated", "sync"), "runtime",
              "'simulated' or 'sync' ('process' is for robots: robodual serve, and bench dual)")
         need(math.isfinite(self.control_hz) and self.control_hz > 0, "control_hz", "> 0")
@@ -128,6 +135,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     policy = from_pretrained(cfg.policy, device=cfg.device)
     if cfg.guidance_scale is not None:
         policy.set_guidance_scale(cfg.guidance_scale)
+    specialist = getattr(policy, "specialist", policy)  # a dual policy's, or the specialist itself
+    if hasattr(specialist, "inference"):
+        specialist.inference = cfg.inference
+    elif cfg.inference != "auto":
+        raise ValueError(f"--inference {cfg.inference}: a {policy.kind} policy has no specialist to sample")
     if cfg.replan_every is not None:
         if policy.kind != "generalist":
             raise ValueError("--replan-every applies to generalist-only policies")
@@ -150,7 +162,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     info = evaluate(
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
         seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,
-        num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra={"instructions": cfg.instructions},
+        num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra={"instructions": cfg.instructions, "inference": cfg.inference},
     )
     if cfg.opposite:
         # a file: its entries for the opposite tasks (those not in it: their training instruction)

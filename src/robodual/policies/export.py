@@ -33,23 +33,17 @@ from __future__ import annotations
 import copy
 import importlib.util
 import json
-import logging
 import math
 import time
-import warnings
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
 from .. import __version__
 from ..atomic import atomic_directory, json_default
-from ..records import SpecialistCondition
-from ..specialist import inference as _inference
-from ..specialist.configuration import SpecialistConfig, scheduler_class_name
-from ..specialist.diffusion import encode_for_sampling, guided, make_scheduler, sample
+from ..specialist.diffusion import make_scheduler, sample
+from ..specialist.graph_runtime import OPSET, ControlStep, config_refusal, export_onnx, graph_refusal, new_session
 from .guard import check_instruction, state_bounds
 from .pretrained import read_policy_config, resolve_policy_dir
 from .specialist_policy import GENERALIST_ACTION_STATS, SpecialistPolicy, SpecialistPolicyConfig
@@ -60,7 +54,6 @@ FORMATS = ("onnx",)
 EXPORTERS = ("dynamo", "torchscript")
 #: Bumped when the artefact layout changes; the loader refuses versions newer than it knows.
 ARTEFACT_VERSION = 1
-OPSET = 18
 MODEL_NAME = "model.onnx"
 CONFIG_NAME = "config.json"
 STATS_NAME = "normalization.json"
@@ -70,77 +63,14 @@ DEFAULT_TOLERANCE = 1e-4
 
 
 # --- what can be exported ---------------------------------------------------------------------
-def config_refusal(cfg: SpecialistConfig) -> str | None:
-    """Why a specialist with this config cannot be exported (None: it can)."""
-    for s in cfg.sensors if cfg.use_sensors else []:
-        if s.encoder != "vit":
-            return (f"sensor {s.name!r} uses encoder={s.encoder!r} (a frozen Hugging Face model from "
-                    f"{s.pretrained_path!r}), which the export does not trace into the graph; only encoder='vit' "
-                    "sensors (trained with the specialist) are exported")
-    if scheduler_class_name(cfg.noise_scheduler_type) != "DDIMScheduler":
-        return (f"noise_scheduler_type is {cfg.noise_scheduler_type!r}; the exported graph unrolls the deterministic "
-                "DDIM update (noise_scheduler_type 'DDIM'), and stochastic or multistep schedulers (DDPM, "
-                "DPM-Solver, ...) are not exported")
-    return None
-
-
 def export_refusal(policy: SpecialistPolicy) -> str | None:
     """Why `policy` cannot be exported (None: it can)."""
-    reason = config_refusal(policy.config.specialist)
-    if reason is not None:
-        return reason
-    dtypes = {p.dtype for p in policy.model.parameters()}
-    if dtypes != {torch.float32}:
-        return f"the model's weights are {sorted(str(d) for d in dtypes)}; the export takes float32 weights"
-    reason = _inference.supports(policy.model, make_scheduler(policy.config.specialist))
-    if reason is not None:
-        return f"the export traces specialist/inference.py's fast path, which does not cover this model: {reason}"
-    return None
+    return graph_refusal(policy.model, make_scheduler(policy.config.specialist))
 
 
 def _refuse(reason: str | None) -> None:
     if reason is not None:
         raise ValueError(f"cannot export this specialist: {reason}")
-
-
-# --- the graph --------------------------------------------------------------------------------
-class ControlStep(nn.Module):
-    """The traced function: normalised inputs (in `input_names` order) -> normalised chunk."""
-
-    def __init__(self, model: nn.Module, cfg: SpecialistConfig, *, latents: bool, generalist_actions: bool):
-        super().__init__()
-        self.model, self.cfg = model, cfg
-        self.sensors = [s.name for s in cfg.sensors] if cfg.use_sensors else []
-        self.has_latents, self.has_gen = latents, generalist_actions
-        # the same coefficients `sample` uses (DDIMSteps is bitwise diffusers' DDIM step)
-        self.ddim = _inference.DDIMSteps(make_scheduler(cfg), cfg.num_inference_steps)
-
-    @property
-    def input_names(self) -> list[str]:
-        names = ["proprio"] + [f"image_{i}" for i in range(len(self.sensors))]
-        names += ["latents", "latents_mask"] if self.has_latents else []
-        names += ["generalist_actions", "generalist_actions_mask"] if self.has_gen else []
-        return names + ["noise"]
-
-    def condition(self, proprio: torch.Tensor, *rest: torch.Tensor) -> tuple[SpecialistCondition, torch.Tensor]:
-        it = iter(rest)
-        cond = SpecialistCondition(proprio=proprio, images={k: next(it) for k in self.sensors})
-        if self.has_latents:
-            cond.latents, cond.latents_mask = next(it), next(it)
-        if self.has_gen:
-            cond.generalist_actions, cond.generalist_actions_mask = next(it), next(it)
-        return cond, next(it)
-
-    def forward(self, proprio: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
-        cond, x = self.condition(proprio, *rest)
-        enc, use_cfg = encode_for_sampling(self.model, cond, inference="fast")
-        run = _inference.FastDenoiser(self.model, enc, self.ddim.timesteps, 2 if use_cfg else 1)
-        for i in range(len(self.ddim)):
-            out = run(i, x)
-            if use_cfg:
-                out = guided(*out.chunk(2), self.cfg.guidance_scale)
-            x = self.ddim.step(i, out, x)
-        return x
 
 
 def _example_inputs(step: ControlStep, latent_tokens: int | None, seed: int = 0) -> tuple[torch.Tensor, ...]:
@@ -164,37 +94,19 @@ def _example_inputs(step: ControlStep, latent_tokens: int | None, seed: int = 0)
 
 
 def _onnx_export(step: ControlStep, args: tuple, path: Path, exporter: str) -> None:
-    quiet = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
-    levels = [q.level for q in quiet]
     try:
-        for q in quiet:
-            q.setLevel(logging.ERROR)
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")  # tracer and deprecation warnings: the check below decides
-            kwargs: dict[str, Any] = dict(input_names=step.input_names, output_names=["actions"],
-                                          opset_version=OPSET, external_data=False)
-            if exporter == "dynamo":
-                # onnxscript's optimiser adds minutes and nothing onnxruntime's own graph passes miss
-                torch.onnx.export(step, args, str(path), dynamo=True, optimize=False, verbose=False, **kwargs)
-            else:
-                torch.onnx.export(step, args, str(path), dynamo=False, **kwargs)
-    except Exception as e:  # what the exporter cannot translate
-        raise ValueError(f"cannot export this specialist: torch.onnx ({exporter}) failed: {type(e).__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''}") from e
-    finally:
-        for q, lv in zip(quiet, levels):
-            q.setLevel(lv)
+        export_onnx(step, args, path, exporter)
+    except ValueError as e:
+        raise ValueError(f"cannot export this specialist: {e}") from e
 
 
 def _check_graph(path: Path, step: ControlStep, args: tuple, tolerance: float) -> float:
     """Run the exported graph on `args` and compare with the plain module code (eager sampling)."""
     try:
-        import onnxruntime as ort
+        import onnxruntime  # noqa: F401
     except ImportError:
         raise ValueError("checking the export needs onnxruntime: pip install 'robodual[export]'") from None
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    sess = new_session(path)
     feed = {n: a.numpy() for n, a in zip(step.input_names, args)}
     got = sess.run(["actions"], feed)[0]
     cond, noise = step.condition(*args)
@@ -314,7 +226,7 @@ def export_policy(
         latent_tokens = None
 
     model = copy.deepcopy(policy.model).float().cpu().eval()
-    step = ControlStep(model, cfg, latents=has_latents, generalist_actions=has_gen).eval()
+    step = ControlStep(model, cfg, make_scheduler(cfg), latents=has_latents, generalist_actions=has_gen).eval()
     args = _example_inputs(step, latent_tokens)
     stats_keys = [pcfg.state_key, pcfg.action_key] + ([GENERALIST_ACTION_STATS] if
                                                       GENERALIST_ACTION_STATS in policy.stats else [])

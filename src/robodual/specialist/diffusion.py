@@ -9,13 +9,15 @@ through `prediction_type`.
 
 `sample(..., inference=...)` picks how a control step runs: "eager" is the plain module code of
 `modeling.py` and the scheduler's own `step`; "fast" is `specialist/inference.py` (same function,
-fewer ops; DDIM only) and raises when that does not cover the model or scheduler; "auto" (the
-default) is "fast" where covered, else "eager" with a one-time warning saying why.
+fewer ops; DDIM only) and raises when that does not cover the model or scheduler; "ort" is the
+fast path traced into one ONNX graph and run by ONNX Runtime (`specialist/graph_runtime.py`; CPU,
+float32, needs onnxruntime) and raises when it cannot run; "auto" (the default) is "ort" where it
+can run, else "fast" where covered, else "eager" with a one-time warning saying why (a graph that
+fails to build falls back to "fast" with a one-time warning too).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import warnings
 
@@ -23,11 +25,13 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 
 from ..records import SpecialistCondition
+from . import graph_runtime as _graph
 from . import inference as _inference
+from .guidance import encode_branches, guidance_drop, guided  # noqa: F401  (guidance_drop: part of this API)
 from .configuration import GUIDABLE, SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
-INFERENCE_MODES = ("auto", "fast", "eager")
+INFERENCE_MODES = ("auto", "fast", "eager", "ort")
 
 
 def make_scheduler(cfg: SpecialistConfig) -> SchedulerMixin:
@@ -143,16 +147,6 @@ def condition_drops(
     return drop
 
 
-def guidance_drop(cfg: SpecialistConfig, batch: int, device: torch.device) -> dict[str, torch.Tensor]:
-    """The unconditional branch: every guided condition replaced by its null."""
-    return {c: torch.ones(batch, dtype=torch.bool, device=device) for c in cfg.guided_conditions}
-
-
-def guided(cond_out: torch.Tensor, uncond_out: torch.Tensor, scale: float) -> torch.Tensor:
-    """Classifier-free guidance: uncond + scale * (cond - uncond)."""
-    return uncond_out + scale * (cond_out - uncond_out)
-
-
 # --- choosing the inference path --------------------------------------------------------------
 _warned: set[str] = set()  # reasons already reported by inference="auto"
 
@@ -160,8 +154,9 @@ _warned: set[str] = set()  # reasons already reported by inference="auto"
 def use_fast_path(model: SpecialistModel, scheduler, inference: str) -> bool:
     """Resolve `inference` for this model and scheduler (None: the model alone, for encoding).
 
-    "eager" -> False; "fast" -> True, or a ValueError naming what the fast path does not cover;
-    "auto" -> whether it is covered, warning once per reason when it is not.
+    "eager" -> False; "fast" (and "ort", whose graph is the fast path) -> True, or a ValueError
+    naming what the fast path does not cover; "auto" -> whether it is covered, warning once per
+    reason when it is not.
     """
     if inference not in INFERENCE_MODES:
         raise ValueError(f"inference must be one of {INFERENCE_MODES}, got {inference!r}")
@@ -170,9 +165,9 @@ def use_fast_path(model: SpecialistModel, scheduler, inference: str) -> bool:
     reason = _inference.supports(model, scheduler)
     if reason is None:
         return True
-    if inference == "fast":
+    if inference in ("fast", "ort"):
         raise ValueError(
-            f"inference='fast': specialist/inference.py does not cover this: {reason}. "
+            f"inference={inference!r}: specialist/inference.py does not cover this: {reason}. "
             "Use inference='eager' (the plain module code), or 'auto' to fall back to it with a warning."
         )
     if reason not in _warned:
@@ -185,6 +180,34 @@ def use_fast_path(model: SpecialistModel, scheduler, inference: str) -> bool:
     return False
 
 
+def graph_reason(model: SpecialistModel, scheduler, cond: SpecialistCondition) -> str | None:
+    """Why this call cannot run through ONNX Runtime (None: it can)."""
+    if not _graph.onnxruntime_available():
+        return "onnxruntime is not installed (pip install onnxruntime)"
+    devices = {t.device.type for t in (cond.proprio, *cond.images.values(), cond.latents, cond.generalist_actions)
+               if isinstance(t, torch.Tensor)}
+    if devices - {"cpu"}:
+        return f"the condition is on {sorted(devices)}; the graph runs on the CPU"
+    if cond.proprio.dtype != torch.float32:
+        return f"the condition is {cond.proprio.dtype}; the graph takes float32"
+    if next(model.parameters()).device.type != "cpu":
+        return "the model is not on the CPU"
+    return _graph.graph_refusal(model, scheduler) or _graph.failure(model)
+
+
+def resolve_inference(model: SpecialistModel, scheduler, inference: str, cond: SpecialistCondition) -> str:
+    """The path `sample` takes for this call: "ort", "fast" or "eager" (see the module doc)."""
+    if inference == "ort":
+        reason = graph_reason(model, scheduler, cond)
+        if reason is not None:
+            raise ValueError(f"inference='ort' cannot run: {reason}. Use inference='fast' or 'auto'.")
+        return "ort"
+    fast = use_fast_path(model, scheduler, inference)
+    if inference == "auto" and fast and graph_reason(model, scheduler, cond) is None:
+        return "ort"
+    return "fast" if fast else "eager"
+
+
 # --- sampling ---------------------------------------------------------------------------------
 def encode_for_sampling(
     model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None = None, *, inference: str = "auto"
@@ -195,35 +218,7 @@ def encode_for_sampling(
     Returns the encoded condition (2B rows with guidance: conditional first) and whether guidance
     is used. `inference` as in `sample` (only the model is checked here).
     """
-    return _encode(model, cond, guidance_scale, use_fast_path(model, None, inference))
-
-
-def _encode(model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None, fast: bool):
-    cfg = model.cfg
-    scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-    B, device = cond.batch_size, cond.proprio.device
-    sensor_tokens = _inference.encode_sensors(model, cond.images) if fast else model.encode_sensors(cond.images)
-    use_cfg = scale != 1.0 and len(cfg.guided_conditions) > 0
-    if not use_cfg:
-        return model.encode_condition(cond, sensor_tokens=sensor_tokens), use_cfg
-    # Both branches in one call: the condition stacked twice with the guided conditions dropped
-    # for the second copy only. Same rows as enc.repeat_for_guidance(uncond) (the drop is per
-    # sample), but the condition projections and every block's context keys/values run once.
-    drop = {k: torch.cat([torch.zeros_like(v), v]) for k, v in guidance_drop(cfg, B, device).items()}
-    sensor_tokens = None if sensor_tokens is None else torch.cat([sensor_tokens, sensor_tokens])
-    enc = model.encode_condition(_stack_twice(cond), drop, sensor_tokens=sensor_tokens)
-    return enc, use_cfg
-
-
-def _stack_twice(cond: SpecialistCondition) -> SpecialistCondition:
-    def twice(v):
-        if isinstance(v, torch.Tensor):
-            return torch.cat([v, v])
-        if isinstance(v, dict):
-            return {k: twice(x) for k, x in v.items()}
-        return v
-
-    return dataclasses.replace(cond, **{f.name: twice(getattr(cond, f.name)) for f in dataclasses.fields(cond)})
+    return encode_branches(model, cond, guidance_scale, use_fast_path(model, None, inference))
 
 
 def denoise_loop(
@@ -289,14 +284,30 @@ def sample(
 
     The condition is encoded once (sensor tokens and the cross-attention keys/values are shared
     by every denoising step); with guidance both branches run as one batch of 2B.
-    inference: "auto" (default) | "fast" | "eager", see the module doc and `use_fast_path`.
+    inference: "auto" (default) | "fast" | "eager" | "ort", see the module doc and
+    `resolve_inference`.
     noise: the initial sample (default: drawn from `generator`); schedulers whose initial noise
     is not unit-variance (Euler) scale it by their `init_noise_sigma`.
     """
     cfg = model.cfg
-    fast = use_fast_path(model, scheduler, inference)
+    path = resolve_inference(model, scheduler, inference, cond)
+    if path == "ort":
+        x = noise if noise is not None else torch.randn(
+            cond.batch_size, cfg.chunk_size, cfg.action_dim, generator=generator, device=cond.proprio.device)
+        scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+        try:
+            return _graph.sample_graph(model, scheduler, cond, x, guidance_scale=scale,
+                                       num_inference_steps=num_inference_steps or cfg.num_inference_steps)
+        except ValueError as e:
+            if inference == "ort":
+                raise
+            _graph.remember_failure(model, str(e))
+            warnings.warn(f"specialist sampling runs specialist/inference.py's fast path: the ONNX graph "
+                          f"could not be built ({e}). Pass inference='fast' to choose it explicitly.", stacklevel=2)
+            path = "fast"
+    fast = path == "fast"
     with torch.inference_mode():
-        enc, use_cfg = _encode(model, cond, guidance_scale, fast)
+        enc, use_cfg = encode_branches(model, cond, guidance_scale, fast)
         dtype = enc.cond_vec.dtype
         B, device = cond.batch_size, cond.proprio.device
         x = noise if noise is not None else torch.randn(

@@ -1,0 +1,306 @@
+"""The specialist's control step as one ONNX graph run by ONNX Runtime: the "ort" path of
+`diffusion.sample` and the graph `robodual export` writes.
+
+`ControlStep` is the traced function: normalised inputs -> the normalised chunk after every DDIM
+step with classifier-free guidance, computed by specialist/inference.py's fast path. A graph
+runtime runs it with fewer and fused kernels and no Python between ops, which at batch 1 is most
+of a control step's time on a CPU (`bench specialist --inference ort` against `fast`).
+
+`sample_graph` (what `sample(..., inference="ort")` calls, and "auto" on a CPU when
+onnxruntime is installed) exports the graph on first use and keeps an ONNX Runtime session per
+input signature on the model object:
+
+* the signature is the batch size, each input's shape, the guidance scale, the scheduler's
+  config and step count and the torch thread count; latent sequences are padded with masked
+  tokens to the next power of two (>= 8), so instructions of different lengths share a graph;
+* every session remembers the weights it was exported from (each parameter's and buffer's
+  identity and in-place version counter): after an optimiser step or `load_state_dict` the next
+  call exports again, so a graph never runs stale weights;
+* models in training mode (dropout active) and anything `graph_refusal` names run the fast path.
+
+The graph computes the same function as the module code up to float rounding (graph passes
+reorder sums): tests/test_graph_runtime.py bounds the difference at 1e-4 normalised units, the
+tolerance `robodual export` checks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import threading
+import warnings
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..records import SpecialistCondition
+from . import inference as _inference
+from .configuration import SpecialistConfig, scheduler_class_name
+from .guidance import encode_branches, guided
+
+OPSET = 18
+#: Sessions kept per model (least recently used dropped first).
+MAX_SESSIONS = 8
+#: Smallest latent bucket; longer sequences pad to the next power of two.
+MIN_LATENT_BUCKET = 8
+
+_log = logging.getLogger(__name__)
+
+
+# --- the graph --------------------------------------------------------------------------------
+class ControlStep(nn.Module):
+    """The traced function: normalised inputs (in `input_names` order) -> normalised chunk.
+
+    scheduler: the DDIM scheduler sampling uses; guidance_scale / num_inference_steps default to
+    the config's (what an exported artefact bakes in); `sample_graph` passes the ones `sample`
+    was called with.
+    """
+
+    def __init__(self, model: nn.Module, cfg: SpecialistConfig, scheduler, *, latents: bool, generalist_actions: bool,
+                 guidance_scale: float | None = None, num_inference_steps: int | None = None):
+        super().__init__()
+        self.model, self.cfg = model, cfg
+        self.sensors = [s.name for s in cfg.sensors] if cfg.use_sensors else []
+        self.has_latents, self.has_gen = latents, generalist_actions
+        self.guidance_scale = float(cfg.guidance_scale if guidance_scale is None else guidance_scale)
+        # the same coefficients `sample` uses (DDIMSteps is bitwise diffusers' DDIM step)
+        self.ddim = _inference.DDIMSteps(scheduler, num_inference_steps or cfg.num_inference_steps)
+
+    @property
+    def input_names(self) -> list[str]:
+        names = ["proprio"] + [f"image_{i}" for i in range(len(self.sensors))]
+        names += ["latents", "latents_mask"] if self.has_latents else []
+        names += ["generalist_actions", "generalist_actions_mask"] if self.has_gen else []
+        return names + ["noise"]
+
+    def condition(self, proprio: torch.Tensor, *rest: torch.Tensor) -> tuple[SpecialistCondition, torch.Tensor]:
+        it = iter(rest)
+        cond = SpecialistCondition(proprio=proprio, images={k: next(it) for k in self.sensors})
+        if self.has_latents:
+            cond.latents, cond.latents_mask = next(it), next(it)
+        if self.has_gen:
+            cond.generalist_actions, cond.generalist_actions_mask = next(it), next(it)
+        return cond, next(it)
+
+    def forward(self, proprio: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        cond, x = self.condition(proprio, *rest)
+        enc, use_cfg = encode_branches(self.model, cond, self.guidance_scale, fast=True)
+        run = _inference.FastDenoiser(self.model, enc, self.ddim.timesteps, 2 if use_cfg else 1)
+        for i in range(len(self.ddim)):
+            out = run(i, x)
+            if use_cfg:
+                out = guided(*out.chunk(2), self.guidance_scale)
+            x = self.ddim.step(i, out, x)
+        return x
+
+
+def config_refusal(cfg: SpecialistConfig) -> str | None:
+    """Why a specialist with this config has no graph (None: it can have one)."""
+    for s in cfg.sensors if cfg.use_sensors else []:
+        if s.encoder != "vit":
+            return (f"sensor {s.name!r} uses encoder={s.encoder!r} (a frozen Hugging Face model from "
+                    f"{s.pretrained_path!r}), which is not traced into the graph; only encoder='vit' "
+                    "sensors (trained with the specialist) are")
+    if scheduler_class_name(cfg.noise_scheduler_type) != "DDIMScheduler":
+        return (f"noise_scheduler_type is {cfg.noise_scheduler_type!r}; the graph unrolls the deterministic "
+                "DDIM update (noise_scheduler_type 'DDIM'), and stochastic or multistep schedulers (DDPM, "
+                "DPM-Solver, ...) are not traced")
+    return None
+
+
+def graph_refusal(model: nn.Module, scheduler=None) -> str | None:
+    """Why this model (sampled with `scheduler`) has no graph (None: it can have one)."""
+    cfg = getattr(model, "cfg", None)
+    if not isinstance(cfg, SpecialistConfig):
+        return f"{type(model).__name__} is not a SpecialistModel"
+    reason = config_refusal(cfg)
+    if reason is not None:
+        return reason
+    dtypes = {p.dtype for p in model.parameters()}
+    if dtypes != {torch.float32}:
+        return f"the model's weights are {sorted(str(d) for d in dtypes)}; the graph takes float32 weights"
+    reason = _inference.supports(model, scheduler)
+    if reason is not None:
+        return f"the graph traces specialist/inference.py's fast path, which does not cover this model: {reason}"
+    return None
+
+
+def export_onnx(step: ControlStep, args: tuple, path: str | Path, exporter: str = "torchscript") -> None:
+    """Write `step` traced on `args` to `path` (weights inside); a ValueError says what the
+    exporter could not translate. exporter: "torchscript" (the tracer) or "dynamo" (torch.export,
+    needs onnxscript)."""
+    quiet = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
+    levels = [q.level for q in quiet]
+    try:
+        for q in quiet:
+            q.setLevel(logging.ERROR)
+        with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+            warnings.simplefilter("ignore")  # tracer and deprecation warnings: callers check the graph
+            kwargs: dict[str, Any] = dict(input_names=step.input_names, output_names=["actions"],
+                                          opset_version=OPSET, external_data=False)
+            if exporter == "dynamo":
+                # onnxscript's optimiser adds minutes and nothing onnxruntime's own graph passes miss
+                torch.onnx.export(step, args, str(path), dynamo=True, optimize=False, verbose=False, **kwargs)
+            else:
+                torch.onnx.export(step, args, str(path), dynamo=False, **kwargs)
+    except Exception as e:  # what the exporter cannot translate
+        raise ValueError(f"torch.onnx ({exporter}) failed: {type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''}") from e
+    finally:
+        for q, lv in zip(quiet, levels):
+            q.setLevel(lv)
+
+
+def onnxruntime_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def new_session(path: str | Path, threads: int | None = None):
+    """An ONNX Runtime CPU session with every graph optimisation, `threads` intra-op threads
+    (default: torch's) and no spinning between runs (a control loop sleeps between ticks, and
+    spinning threads would take the cores from the generalist worker beside it)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = int(threads or torch.get_num_threads())
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+# --- the "ort" path of sample -----------------------------------------------------------------
+def weights_version(model: nn.Module) -> tuple:
+    """Changes whenever a parameter or buffer is replaced or modified in place."""
+    return tuple((id(t), t._version) for t in (*model.parameters(), *model.buffers()))
+
+
+def latent_bucket(n: int) -> int:
+    b = MIN_LATENT_BUCKET
+    while b < n:
+        b *= 2
+    return b
+
+
+def _feeds(model: nn.Module, cond: SpecialistCondition, x: torch.Tensor) -> tuple[dict, list[torch.Tensor]]:
+    """The graph's inputs for `cond` (latents padded to their bucket) and what decides the graph."""
+    cfg = model.cfg
+    B = cond.batch_size
+    inputs = [cond.proprio.float()]
+    for s in cfg.sensors if cfg.use_sensors else []:
+        inputs.append(cond.images[s.name].float())
+    has_latents = bool(cfg.use_latents and cond.latents is not None)
+    if has_latents:
+        lat = cond.latents.float()
+        mask = cond.latents_mask if cond.latents_mask is not None else torch.ones(lat.shape[:2], dtype=torch.bool)
+        L, bucket = lat.shape[1], latent_bucket(lat.shape[1])
+        if bucket > L:
+            lat = torch.cat([lat, lat.new_zeros(B, bucket - L, lat.shape[2])], dim=1)
+            mask = torch.cat([mask.bool(), mask.new_zeros(B, bucket - L, dtype=torch.bool)], dim=1)
+        inputs += [lat, mask.bool()]
+    has_gen = bool(cfg.use_generalist_actions)
+    if has_gen:  # an absent chunk is the model's own null: zeros, all masked
+        k, A = cfg.chunk_size, cfg.action_dim
+        if cond.generalist_actions is None:
+            inputs += [torch.zeros(B, k, A), torch.zeros(B, k, dtype=torch.bool)]
+        else:
+            gmask = cond.generalist_actions_mask
+            gmask = torch.ones(B, k, dtype=torch.bool) if gmask is None else gmask.bool()
+            inputs += [cond.generalist_actions.float(), gmask]
+    inputs.append(x.float())
+    return {"latents": has_latents, "generalist_actions": has_gen}, inputs
+
+
+def _scheduler_key(scheduler) -> str:
+    return json.dumps({k: v for k, v in dict(scheduler.config).items() if not k.startswith("_")},
+                      sort_keys=True, default=str)
+
+
+class _Graphs:
+    """The sessions of one model, least recently used first."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.sessions: OrderedDict[tuple, Any] = OrderedDict()
+        self.version: tuple | None = None
+        self.failed: str | None = None  # why building a graph failed for these weights
+
+
+_GRAPHS_ATTR = "_robodual_graphs"
+
+
+def _graphs(model: nn.Module) -> _Graphs:
+    g = model.__dict__.get(_GRAPHS_ATTR)
+    if g is None:
+        g = _Graphs()
+        model.__dict__[_GRAPHS_ATTR] = g  # not a submodule or buffer: state_dict and deepcopy ignore it
+    return g
+
+
+def failure(model: nn.Module) -> str | None:
+    """Why building a graph for the model's current weights failed (None: it has not)."""
+    g = model.__dict__.get(_GRAPHS_ATTR)
+    if g is None or g.failed is None:
+        return None
+    return g.failed if g.version == weights_version(model) else None
+
+
+def remember_failure(model: nn.Module, reason: str) -> None:
+    """Keep "auto" from re-exporting on every call after a failed export (until the weights change)."""
+    g = _graphs(model)
+    with g.lock:
+        g.version, g.failed = weights_version(model), reason
+        g.sessions.clear()
+
+
+def sample_graph(model: nn.Module, scheduler, cond: SpecialistCondition, x: torch.Tensor, *,
+                 guidance_scale: float, num_inference_steps: int) -> torch.Tensor:
+    """The normalised chunk (B, k_s, A) from initial noise `x`, through ONNX Runtime.
+
+    Raises ValueError when the graph cannot be built (the caller decides whether to fall back).
+    """
+    cfg = model.cfg
+    flags, inputs = _feeds(model, cond, x)
+    threads = torch.get_num_threads()
+    key = (tuple((tuple(t.shape), str(t.dtype)) for t in inputs), flags["latents"], flags["generalist_actions"],
+           float(guidance_scale), int(num_inference_steps), _scheduler_key(scheduler), threads)
+    graphs = _graphs(model)
+    version = weights_version(model)
+    with graphs.lock:
+        if graphs.version != version:
+            graphs.sessions.clear()
+            graphs.version, graphs.failed = version, None
+        sess = graphs.sessions.get(key)
+        if sess is None:
+            step = ControlStep(model, cfg, scheduler, latents=flags["latents"],
+                               generalist_actions=flags["generalist_actions"],
+                               guidance_scale=guidance_scale, num_inference_steps=num_inference_steps).eval()
+            args = tuple(t.detach().clone() for t in inputs)
+            with tempfile.TemporaryDirectory(prefix="robodual-graph-") as tmp:
+                path = Path(tmp) / "control_step.onnx"
+                export_onnx(step, args, path)
+                try:
+                    sess = (new_session(path, threads), step.input_names)
+                except Exception as e:  # onnxruntime's own errors are not ValueErrors
+                    raise ValueError(f"onnxruntime could not load the graph: {type(e).__name__}: {e}") from e
+            _log.info("specialist graph exported for inputs %s", [tuple(t.shape) for t in inputs])
+            graphs.sessions[key] = sess
+            while len(graphs.sessions) > MAX_SESSIONS:
+                graphs.sessions.popitem(last=False)
+        else:
+            graphs.sessions.move_to_end(key)
+    sess, names = sess
+    wanted = {i.name for i in sess.get_inputs()}  # the tracer drops inputs the graph does not read
+    feed = {n: t.detach().cpu().numpy() for n, t in zip(names, inputs) if n in wanted}
+    out = sess.run(["actions"], feed)[0]
+    return torch.from_numpy(out).to(x.dtype)

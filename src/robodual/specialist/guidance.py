@@ -1,0 +1,64 @@
+"""Classifier-free guidance at sampling time: the unconditional branch (every guided condition
+replaced by its null), the encoding of both branches as one batch, and their combination.
+
+Training's side of guidance (which conditions are dropped, how often) is
+`diffusion.condition_drops`; both read `SpecialistConfig.guided_conditions`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from ..records import SpecialistCondition
+from . import inference as _inference
+from .configuration import SpecialistConfig
+from .modeling import EncodedCondition, SpecialistModel
+
+
+def guidance_drop(cfg: SpecialistConfig, batch: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """The unconditional branch: every guided condition replaced by its null."""
+    return {c: torch.ones(batch, dtype=torch.bool, device=device) for c in cfg.guided_conditions}
+
+
+def guided(cond_out: torch.Tensor, uncond_out: torch.Tensor, scale: float) -> torch.Tensor:
+    """Classifier-free guidance: uncond + scale * (cond - uncond)."""
+    return uncond_out + scale * (cond_out - uncond_out)
+
+
+def uses_guidance(cfg: SpecialistConfig, scale: float) -> bool:
+    """Whether sampling at `scale` runs the unconditional branch (scale 1 is the conditional model)."""
+    return scale != 1.0 and len(cfg.guided_conditions) > 0
+
+
+def encode_branches(model: SpecialistModel, cond: SpecialistCondition, guidance_scale: float | None,
+                    fast: bool) -> tuple[EncodedCondition, bool]:
+    """The per-control-step encoding: sensor encoders + resamplers (run once, shared by both
+    branches) and the condition / cross-attention keys and values; with guidance 2B rows,
+    conditional first. fast: sensors through specialist/inference.py. Returns (enc, guided?)."""
+    cfg = model.cfg
+    scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+    B, device = cond.batch_size, cond.proprio.device
+    sensor_tokens = _inference.encode_sensors(model, cond.images) if fast else model.encode_sensors(cond.images)
+    use_cfg = uses_guidance(cfg, scale)
+    if not use_cfg:
+        return model.encode_condition(cond, sensor_tokens=sensor_tokens), use_cfg
+    # Both branches in one call: the condition stacked twice with the guided conditions dropped
+    # for the second copy only. Same rows as enc.repeat_for_guidance(uncond) (the drop is per
+    # sample), but the condition projections and every block's context keys/values run once.
+    drop = {k: torch.cat([torch.zeros_like(v), v]) for k, v in guidance_drop(cfg, B, device).items()}
+    sensor_tokens = None if sensor_tokens is None else torch.cat([sensor_tokens, sensor_tokens])
+    enc = model.encode_condition(_stack_twice(cond), drop, sensor_tokens=sensor_tokens)
+    return enc, use_cfg
+
+
+def _stack_twice(cond: SpecialistCondition) -> SpecialistCondition:
+    def twice(v):
+        if isinstance(v, torch.Tensor):
+            return torch.cat([v, v])
+        if isinstance(v, dict):
+            return {k: twice(x) for k, x in v.items()}
+        return v
+
+    return dataclasses.replace(cond, **{f.name: twice(getattr(cond, f.name)) for f in dataclasses.fields(cond)})
