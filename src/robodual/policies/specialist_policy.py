@@ -142,8 +142,10 @@ GENERALIST_ACTION_STATS = "generalist.action"
 class SpecialistPolicy(PreTrainedPolicy, nn.Module):
     """config + normalisation stats (feature key -> NormStats) + the DiT.
 
-    inference: how sampling runs ("auto": the fast path of `specialist.inference` when it covers
-    the model and scheduler, else the plain module code; "fast"; "eager": always the plain code).
+    inference: how sampling runs ("auto": on a CPU the control step as one ONNX graph in ONNX
+    Runtime (`specialist.graph_runtime`), else the fast path of `specialist.inference` when it
+    covers the model and scheduler, else the plain module code; "ort"; "fast"; "eager": always
+    the plain code). See `specialist.diffusion.sample`.
     """
 
     policy_types = ("specialist", "dual")
