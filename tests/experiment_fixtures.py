@@ -24,7 +24,8 @@ def tiny_experiment(tmp_path_factory) -> tuple[Path, Path, dict]:
         base = tmp_path_factory.mktemp("tiny_experiment")
         cfg_path = base / "tiny.toml"
         cfg_path.write_text(TINY_TOML)
-        res = run_experiment(load_config(cfg_path), base / "out", InlineExecutor(), progress=False)
+        # two environments per evaluation: the batched path (any number gives the same episodes)
+        res = run_experiment(load_config(cfg_path), base / "out", InlineExecutor(), progress=False, num_envs=2)
         _RUN.update(dir=base / "out", config=cfg_path, result=res)
     return _RUN["config"], _RUN["dir"], _RUN["result"]
 

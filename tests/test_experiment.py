@@ -53,6 +53,7 @@ def tiny(tmp_path_factory):
     (lambda r: r["policy"][1].update(guidance_scale=3.0), "policy 'generalist': guidance_scale must be absent"),
     (lambda r: r["policy"][3].update(sizes=[3]), "policy 'dual-no-latents': sizes must be a subset of data.sizes"),
     (lambda r: r.update(extra={}), "unknown section(s) ['extra']"),
+    (lambda r: r["experiment"].update(num_envs=0), "experiment.num_envs must be an integer > 0"),
 ])
 def test_bad_configs_are_refused_naming_the_field(edit, message):
     raw = _raw()
@@ -140,6 +141,10 @@ def test_the_tiny_experiment_runs_end_to_end(tiny):
     # the report's success numbers are the evaluation's own
     info = json.loads(next((root / "steps").glob("eval-*/eval/eval_info.json")).read_text())
     assert info["per_task"]["handle-press"]["n_episodes"] == 1
+    # evaluations ran with the experiment's num_envs (how a step runs: not in its hash)
+    evals = [read_done(s.directory(root)) for s in plan.steps if s.kind == "eval"]
+    assert evals and all(d["num_envs"] == 2 for d in evals)
+    assert info["num_envs"] == 2 and info["inference"] == "auto"
     assert results["bench"]["tick_ms_per_tick"] and results["claims"]["C3"]["measured"]
     assert set(results["claims"]) == {"C1", "C2", "C3", "C4"} and results["claims"]["C4"]["ablations"]
     assert results["cpu_time_s"] > 0 and results["machine"]["torch"]
@@ -204,6 +209,17 @@ def test_the_local_executor_runs_steps_in_processes_and_reports_failures(tiny, t
     with pytest.raises(StepFailed, match="fewer than 5"):
         run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False)
     assert read_done(sub.directory(root)) is None
+
+
+def test_the_local_executor_passes_num_envs_to_an_evaluation(tiny, tmp_path):
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    plan = Plan(load_config(cfg_path))
+    ev = next(s for s in plan.steps if s.kind == "eval")
+    (ev.directory(root) / DONE_MARKER).unlink()
+    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False, num_envs=3)
+    assert res["ran"] == [ev.name] and read_done(ev.directory(root))["num_envs"] == 3
+    assert json.loads((ev.directory(root) / "eval" / "eval_info.json").read_text())["num_envs"] == 3
 
 
 def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):

@@ -203,13 +203,16 @@ def cmd_experiment_run(a: argparse.Namespace) -> None:
 
     if a.threads is not None and a.threads < 1:
         raise ValueError(f"--threads must be an integer > 0, got {a.threads}")
+    if a.num_envs is not None and a.num_envs < 1:
+        raise ValueError(f"--num-envs must be an integer > 0, got {a.num_envs}")
     cfg = load_config(a.config)
     options = json.loads(a.executor_options) if a.executor_options else {}
     if not isinstance(options, dict):
         raise ValueError("--executor-options must be a JSON object")
     executor = make_executor(a.executor, folder=os.path.join(a.out, "submitit"), **options)
     try:
-        res = run_experiment(cfg, a.out, executor, device=a.device, threads=a.threads, report=not a.no_report)
+        res = run_experiment(cfg, a.out, executor, device=a.device, threads=a.threads, report=not a.no_report,
+                             num_envs=a.num_envs)
     except StepFailed as e:
         print(f"robodual: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
@@ -367,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help='submitit: JSON of its parameters, e.g. \'{"slurm_partition": "gpu", "timeout_min": 600}\'')
     xr.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="overrides experiment.device")
     xr.add_argument("--threads", type=int, default=None, help="torch threads per step (overrides experiment.threads)")
+    xr.add_argument("--num-envs", type=int, default=None,
+                    help="environments each evaluation steps together (overrides experiment.num_envs)")
     xr.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     xr.set_defaults(fn=cmd_experiment_run)
     xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps")

@@ -67,11 +67,14 @@ class RunSettings:
         name: a title for the report.
         threads: torch CPU threads of each step (None: torch's default).
         device: auto, cpu or cuda, for training and evaluation (`--device` overrides it).
+        num_envs: environments each evaluation steps together, the policy batched across them
+            (`robodual eval --num-envs`; the same episodes as 1, up to float rounding).
     """
 
     name: str = "experiment"
     threads: int | None = None
     device: str = "auto"
+    num_envs: int = 1
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name.strip()):
@@ -80,6 +83,8 @@ class RunSettings:
             _fail("experiment.", "threads", "an integer > 0", self.threads)
         if self.device not in ("auto", "cpu", "cuda"):
             _fail("experiment.", "device", "auto, cpu or cuda", self.device)
+        if not (_is_int(self.num_envs) and self.num_envs > 0):
+            _fail("experiment.", "num_envs", "an integer > 0", self.num_envs)
 
 
 @dataclass

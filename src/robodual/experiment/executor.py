@@ -35,7 +35,7 @@ class Executor(Protocol):
     #: how many steps may run at once
     max_parallel: int
 
-    def submit(self, step_dir: Path, device: str, threads: int | None) -> Job: ...
+    def submit(self, step_dir: Path, device: str, threads: int | None, *, num_envs: int = 1) -> Job: ...
 
 
 class _DoneJob:
@@ -59,11 +59,11 @@ class InlineExecutor:
 
     max_parallel = 1
 
-    def submit(self, step_dir: Path, device: str, threads: int | None) -> Job:
+    def submit(self, step_dir: Path, device: str, threads: int | None, *, num_envs: int = 1) -> Job:
         from .steps import run_step
 
         try:
-            return _DoneJob(run_step(step_dir, device, threads))
+            return _DoneJob(run_step(step_dir, device, threads, num_envs=num_envs))
         except Exception as e:  # reported by result(), as the other executors do
             return _DoneJob(error=e)
 
@@ -81,12 +81,14 @@ def _error_of(log: Path) -> str:
 
 
 class _ProcessJob:
-    def __init__(self, step_dir: Path, device: str, threads: int | None):
+    def __init__(self, step_dir: Path, device: str, threads: int | None, num_envs: int = 1):
         self.step_dir = Path(step_dir)
         self.log = self.step_dir / "log.txt"
         cmd = [sys.executable, "-m", "robodual.experiment.steps", str(self.step_dir), "--device", device]
         if threads:
             cmd += ["--threads", str(threads)]
+        if num_envs != 1:
+            cmd += ["--num-envs", str(num_envs)]
         with open(self.log, "ab") as f:
             self.proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
@@ -118,8 +120,8 @@ class LocalExecutor:
 
     max_parallel = 1
 
-    def submit(self, step_dir: Path, device: str, threads: int | None) -> Job:
-        return _ProcessJob(step_dir, device, threads)
+    def submit(self, step_dir: Path, device: str, threads: int | None, *, num_envs: int = 1) -> Job:
+        return _ProcessJob(step_dir, device, threads, num_envs)
 
 
 def make_executor(name: str, folder: Path | None = None, **options) -> Executor:

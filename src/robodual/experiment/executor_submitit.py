@@ -11,10 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def _run(step_dir: str, device: str, threads: int | None) -> dict:
+def _run(step_dir: str, device: str, threads: int | None, num_envs: int = 1) -> dict:
     from .steps import run_step
 
-    return run_step(step_dir, device, threads)
+    return run_step(step_dir, device, threads, num_envs=num_envs)
 
 
 class _SubmititJob:
@@ -54,6 +54,6 @@ class SubmititExecutor:
         if parameters:
             self.executor.update_parameters(**parameters)
 
-    def submit(self, step_dir: Path, device: str, threads: int | None) -> _SubmititJob:
+    def submit(self, step_dir: Path, device: str, threads: int | None, *, num_envs: int = 1) -> _SubmititJob:
         self.executor.update_parameters(name=Path(step_dir).name)
-        return _SubmititJob(self.executor.submit(_run, str(step_dir), device, threads))
+        return _SubmititJob(self.executor.submit(_run, str(step_dir), device, threads, num_envs))

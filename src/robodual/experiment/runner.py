@@ -79,7 +79,7 @@ def plan_table(plan: Plan, root: Path, rates: Rates) -> str:
 
 
 def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device: str = "auto",
-             threads: int | None = None, progress: bool = True, poll_s: float = 0.5) -> dict:
+             threads: int | None = None, progress: bool = True, poll_s: float = 0.5, num_envs: int = 1) -> dict:
     """Run every step of `plan` that is not done; returns {"ran": [names], "skipped": [names]}.
 
     Steps run as soon as their dependencies are done, at most `executor.max_parallel` at once. A
@@ -107,7 +107,8 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
                     if all(d.is_done(root) for d in s.deps.values()):
                         pending.remove(s)
                         bar.write(f"running  {s.title}  [{s.name}]  estimate {_fmt_s(rates.estimate(s))}")
-                        running[s.name] = (s, executor.submit(s.directory(root), device, threads), time.time())
+                        running[s.name] = (s, executor.submit(s.directory(root), device, threads, num_envs=num_envs),
+                                           time.time())
             elif not running:
                 break
             if not running:
@@ -149,14 +150,15 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, executor: Executor | None = None, *,
                    device: str | None = None, threads: int | None = None, progress: bool = True,
-                   report: bool = True) -> dict:
+                   report: bool = True, num_envs: int | None = None) -> dict:
     """Validate, plan, run, and (by default) write results.json and report.html."""
     validate(cfg)
     plan = Plan(cfg)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     res = run_plan(plan, root, executor, device=device or cfg.run.device,
-                   threads=threads if threads is not None else cfg.run.threads, progress=progress)
+                   threads=threads if threads is not None else cfg.run.threads, progress=progress,
+                   num_envs=num_envs if num_envs is not None else cfg.run.num_envs)
     if report:
         from .report import write_report
 

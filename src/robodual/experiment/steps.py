@@ -7,7 +7,7 @@ without the marker (a killed or failed run) is continued: collection and trainin
 they stopped (`resume=True`), the cache continues after its last complete shard, and the
 evaluation, the subset and the benchmark start again.
 
-`python -m robodual.experiment.steps STEP_DIR [--device D] [--threads N]` runs one step (what the
+`python -m robodual.experiment.steps STEP_DIR [--device D] [--threads N] [--num-envs N]` runs one step (what the
 local and cluster executors start).
 """
 
@@ -48,7 +48,7 @@ def _rel(steps_root: Path, p: Path) -> str:
     return str(Path(p).relative_to(steps_root))
 
 
-def run_collect(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_collect(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     from ..envs import resolve_tasks
     from ..envs.collect import collect
 
@@ -83,7 +83,7 @@ def subset_episodes(dataset, n: int, seed: int) -> list[int]:
     return sorted(chosen)
 
 
-def run_subset(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_subset(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     """A new dataset of the chosen episodes (frames as lossless PNG: the decoded pixels the
     trainers would read from the full dataset), with the source's phrasings; the full size
     reuses the collected dataset."""
@@ -116,7 +116,7 @@ def _train_config(cls, params: dict, dataset: Path, out: Path, device: str, thre
     return cls(dataset=str(dataset), out=str(out), device=device, threads=threads, **params["train"], **extra)
 
 
-def run_train_generalist(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_train_generalist(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     from ..training.config import GeneralistTrainConfig
     from ..training.train_generalist import train_generalist
 
@@ -126,7 +126,7 @@ def run_train_generalist(sd: Path, params: dict, deps: dict, device: str, thread
     return {"run": run, "policy": final}
 
 
-def run_cache(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_cache(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     from ..generalist.fingerprint import generalist_fingerprint
     from ..policies.generalist_policy import GeneralistPolicy
     from ..training.cache_generalist import cache_generalist
@@ -139,7 +139,7 @@ def run_cache(sd: Path, params: dict, deps: dict, device: str, threads: int | No
     return {"cache": sd / "cache", "summary": summary}
 
 
-def run_train_specialist(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_train_specialist(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     from ..training.config import SpecialistTrainConfig
     from ..training.train_specialist import train_specialist
 
@@ -153,7 +153,8 @@ def run_train_specialist(sd: Path, params: dict, deps: dict, device: str, thread
     return {"run": run, "policy": final}
 
 
-def run_eval(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_eval(sd: Path, params: dict, deps: dict, device: str, threads: int | None, num_envs: int = 1,
+             **_options) -> dict:
     from ..evaluation.config import EvalConfig, run_eval as eval_policy
 
     out = sd / "eval"
@@ -163,12 +164,12 @@ def run_eval(sd: Path, params: dict, deps: dict, device: str, threads: int | Non
         atomic_write_json(p.pop("instructions_file"), sd / "instructions.json")
         p["instructions"] = str(sd / "instructions.json")
     cfg = EvalConfig(policy=str(_output(sd.parent, deps["policy"], "policy")), out=str(out),
-                     device=_torch_device(device, threads), threads=threads, **p)
+                     device=_torch_device(device, threads), threads=threads, num_envs=num_envs, **p)
     info = eval_policy(cfg)
     return {"eval_info": out / "eval_info.json", "overall": info["overall"]}
 
 
-def run_bench(sd: Path, params: dict, deps: dict, device: str, threads: int | None) -> dict:
+def run_bench(sd: Path, params: dict, deps: dict, device: str, threads: int | None, **_options) -> dict:
     from ..evaluation.bench_dual import bench_dual
 
     generalist = str(_output(sd.parent, deps["generalist"], "policy")) if "generalist" in deps else None
@@ -188,21 +189,23 @@ def _cpu_s() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def run_step(step_dir: str | Path, device: str = "auto", threads: int | None = None) -> dict:
-    """Run the step in `step_dir` (its step.json) unless it is done; returns its done.json."""
+def run_step(step_dir: str | Path, device: str = "auto", threads: int | None = None, *, num_envs: int = 1) -> dict:
+    """Run the step in `step_dir` (its step.json) unless it is done; returns its done.json.
+    num_envs: environments an evaluation steps together (how it runs, not what it measures)."""
     sd = Path(step_dir)
     done = read_done(sd)
     if done is not None:
         return done
     spec = json.loads((sd / STEP_FILE).read_text())
     t0, c0 = time.perf_counter(), _cpu_s()
-    outputs = RUNNERS[spec["kind"]](sd, spec["params"], spec["deps"], device, threads)
+    outputs = RUNNERS[spec["kind"]](sd, spec["params"], spec["deps"], device, threads, num_envs=num_envs)
     marker = {
         "kind": spec["kind"], "hash": spec["hash"], "title": spec["title"],
         "outputs": {k: _rel(sd.parent, v) for k, v in outputs.items() if isinstance(v, Path)},
         "info": {k: v for k, v in outputs.items() if not isinstance(v, Path)},
         "elapsed_s": round(time.perf_counter() - t0, 3), "cpu_s": round(_cpu_s() - c0, 3),
-        "device": device, "threads": threads, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "device": device, "threads": threads,
+        **({"num_envs": num_envs} if spec["kind"] == "eval" else {}), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     atomic_write_json(marker, sd / DONE_MARKER)
     return marker
@@ -213,9 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("step_dir")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--num-envs", type=int, default=1)
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    run_step(a.step_dir, a.device, a.threads)
+    run_step(a.step_dir, a.device, a.threads, num_envs=a.num_envs)
     return 0
 
 
