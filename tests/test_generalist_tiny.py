@@ -229,3 +229,44 @@ def test_bad_generalist_inputs_give_clear_errors(dataset, tmp_path):
                                                   logger="none", overrides={"wdith": 3}), progress=False)
     with pytest.raises(ValueError, match="multiple of patch_size"):
         tiny_config(image_size=20).validate()
+
+
+def test_fine_tuning_starts_from_the_pretrained_weights_and_keeps_its_statistics(dataset, tmp_path):
+    pre = tg.train_generalist(cfg(dataset, tmp_path / "pre", steps=4), progress=False)
+    # another dataset (other actions, so other statistics) of the same cameras and action size
+    other = write_synthetic_dataset(tmp_path / "other", episodes=2, seed=5)
+    tc = GeneralistTrainConfig(dataset=str(other), out=str(tmp_path / "ft"), steps=2, batch_size=4, save_every=2,
+                               logger="none", random_shift=1, init_from=str(tmp_path / "pre"), lr=1e-5)
+    task = tg.build_task(tc, torch.device("cpu"))
+    base = GeneralistPolicy.from_pretrained(pre)
+    start = {k: v.clone() for k, v in task.model.state_dict().items()}
+    assert all(torch.equal(start[k], v) for k, v in base.generalist.state_dict().items())  # not fresh weights
+    assert task.model.training and task.lr == 1e-5
+    assert np.array_equal(task.policy.action_stats.min, base.action_stats.min)  # the tokens keep their meaning
+    assert task.policy.extra["init_from"] == str(tmp_path / "pre")
+    final = tg.train_generalist(tc, progress=False)
+    tuned = GeneralistPolicy.from_pretrained(final)
+    assert tuned.config.to_dict() == base.config.to_dict()
+    moved = [k for k, v in tuned.generalist.state_dict().items() if not torch.equal(v, start[k])]
+    assert moved  # and training changed them
+
+
+def test_fine_tuning_refuses_what_does_not_fit_the_pretrained_generalist(dataset, tmp_path):
+    tg.train_generalist(cfg(dataset, tmp_path / "pre", steps=2), progress=False)
+
+    def ft(**kw):
+        return GeneralistTrainConfig(dataset=str(dataset), out=str(tmp_path / "ft"), steps=1, batch_size=4,
+                                     logger="none", init_from=str(tmp_path / "pre"), **kw)
+
+    with pytest.raises(ValueError, match="overrides must be empty with init_from"):
+        ft(overrides={"width": 64})
+    with pytest.raises(ValueError, match="chunk_size must be unset with init_from"):
+        ft(chunk_size=4)
+    with pytest.raises(ValueError, match="cannot load a generalist from"):
+        tg.build_task(GeneralistTrainConfig(dataset=str(dataset), out=str(tmp_path / "x"), steps=1,
+                                            init_from=str(tmp_path / "nowhere")), torch.device("cpu"))
+    with pytest.raises(ValueError, match="image_size 24 differs from the generalist's 16"):
+        tg.build_task(ft(image_size=24), torch.device("cpu"))
+    with pytest.raises(ValueError, match="is not in the dataset"):
+        tg.build_task(ft(cameras=["nope"]), torch.device("cpu"))
+    assert not (tmp_path / "ft").exists()  # nothing written for a refused start

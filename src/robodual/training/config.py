@@ -182,6 +182,11 @@ class GeneralistTrainConfig(TrainConfig):
         model_path: hf backend: local directory of the base VLM.
         lora_rank: hf backend: LoRA rank (None: the config's, the paper's 32; 0: frozen).
         chunk_size: k_g, actions per generated chunk (None: the config's, 8).
+        init_from: a trained generalist (run or policy directory) the run starts from instead of
+            fresh weights (fine-tuning a broadly pretrained generalist on target tasks): its
+            backend config and action statistics are kept, so the dataset must have its cameras,
+            image size and action dimension, and backend, model_path, chunk_size and overrides
+            are left unset.
     """
 
     batch_size: int = 32
@@ -190,10 +195,19 @@ class GeneralistTrainConfig(TrainConfig):
     model_path: str | None = None
     lora_rank: int | None = None
     chunk_size: int | None = None
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check(self.backend in ("tiny", "hf"), "backend", "tiny or hf", self.backend)
+        _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from.strip() != ""),
+               "init_from", "a generalist run or policy directory", self.init_from)
+        if self.init_from is not None:
+            for name in ("model_path", "chunk_size", "lora_rank"):
+                _check(getattr(self, name) is None, name, "unset with init_from (the checkpoint's config is kept)",
+                       getattr(self, name))
+            _check(not self.overrides, "overrides", "empty with init_from (the checkpoint's config is kept)",
+                   self.overrides)
         _check(self.chunk_size is None or (_is_int(self.chunk_size) and self.chunk_size > 0), "chunk_size",
                "an integer > 0", self.chunk_size)
         _check(self.lora_rank is None or (_is_int(self.lora_rank) and self.lora_rank >= 0), "lora_rank",

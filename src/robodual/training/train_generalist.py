@@ -57,13 +57,42 @@ def train_generalist(tc: GeneralistTrainConfig, resume: bool = False, progress: 
     return run_training(tc, build_task, resume, progress)
 
 
+def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.device) -> GeneralistPolicy:
+    """The trained generalist of `tc.init_from`, checked against the dataset, ready to train on."""
+    try:
+        base = GeneralistPolicy.from_pretrained(tc.init_from, device=device, trainable=True)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"init_from: cannot load a generalist from {tc.init_from}: {e}") from None
+    gcfg = base.config
+    if gcfg.backend != tc.backend:
+        raise ValueError(f"init_from: {tc.init_from} is a {gcfg.backend!r} generalist, the run's backend is "
+                         f"{tc.backend!r}")
+    want = dataset_image_keys(ds, tc.cameras)
+    if list(gcfg.image_keys) != list(want):
+        raise ValueError(f"init_from: the generalist reads cameras {list(gcfg.image_keys)}, the dataset gives {want}")
+    dim = int(ds.features[ACTION_KEY]["shape"][0]) if ACTION_KEY in ds.features else None
+    if dim != gcfg.action_dim:
+        raise ValueError(f"init_from: the generalist acts in {gcfg.action_dim} dimensions, the dataset's "
+                         f"{ACTION_KEY!r} has {dim}")
+    size = int(ds.features[want[0]]["shape"][0])
+    if tc.image_size is not None and tc.image_size != getattr(gcfg, "image_size", tc.image_size):
+        raise ValueError(f"init_from: image_size {tc.image_size} differs from the generalist's {gcfg.image_size}")
+    base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from))
+    base.generalist.train()
+    return base
+
+
 def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
     ds = LeRobotDataset(tc.dataset)
-    gcfg, extra = build_generalist_config(tc, ds)
-    stats = dataset_stats(ds, (ACTION_KEY,))
     torch.manual_seed(tc.seed)  # identical initial weights on every rank and every run
-    model = build_generalist(gcfg).to(device)
-    policy = GeneralistPolicy(model, stats, ACTION_KEY, extra)
+    if tc.init_from is not None:  # fine-tuning: the checkpoint's config, weights and action statistics
+        policy = start_from(tc, ds, device)
+        model, gcfg = policy.generalist, policy.config
+    else:
+        gcfg, extra = build_generalist_config(tc, ds)
+        stats = dataset_stats(ds, (ACTION_KEY,))
+        model = build_generalist(gcfg).to(device)
+        policy = GeneralistPolicy(model, stats, ACTION_KEY, extra)
 
     image_keys = gcfg.image_keys
     keys = [*image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
@@ -101,6 +130,8 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
     return TrainTask(
         name="generalist", model=model, policy=policy, make_batch=make_batch,
         compute_loss=lambda batch, gen, module: model.compute_loss(batch, model=module),
-        lr=gcfg.lr, weight_decay=gcfg.weight_decay, betas=tuple(gcfg.betas), grad_accum=gcfg.grad_accum,
+        lr=gcfg.lr if tc.lr is None else tc.lr,
+        weight_decay=gcfg.weight_decay if tc.weight_decay is None else tc.weight_decay,
+        betas=tuple(gcfg.betas), grad_accum=gcfg.grad_accum,
         summary={"params": model.parameter_breakdown()},
     )
