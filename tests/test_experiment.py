@@ -54,6 +54,14 @@ def tiny(tmp_path_factory):
     (lambda r: r["policy"][3].update(sizes=[3]), "policy 'dual-no-latents': sizes must be a subset of data.sizes"),
     (lambda r: r.update(extra={}), "unknown section(s) ['extra']"),
     (lambda r: r["experiment"].update(num_envs=0), "experiment.num_envs must be an integer > 0"),
+    (lambda r: r["policy"][1].update(pretrain={"steps": 2}, train={}), "policy 'generalist': pretrain must be absent without "
+     "a [pretrain] section"),
+    (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][0].update(pretrain={"steps": 2})),
+     "policy 'specialist': pretrain must be absent for a specialist or dual policy"),
+    (lambda r: r["policy"][1]["train"].update(init_from="x"), "policy 'generalist': train.init_from must be left out"),
+    (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][1].update(pretrain={"steps": 2})),
+     "policy 'generalist': train config: chunk_size must be unset with init_from"),  # fine-tuning keeps the pretrained config
+    (lambda r: r.update(pretrain={"tasks": [], "episodes": 1}), "pretrain.tasks must be a non-empty list"),
 ])
 def test_bad_configs_are_refused_naming_the_field(edit, message):
     raw = _raw()
@@ -317,3 +325,57 @@ def test_opposite_runs_only_with_the_paraphrase_sets_and_is_reported(tmp_path):
     page = _opposite_html({"opposite": rows})
     assert "drawer-close scene" in page and "25.0%" in page and "1/4" in page
     assert _opposite_html({"opposite": []}) == ""
+
+
+def _pretrain_raw() -> dict:
+    """The smoke data with a generalist pretrained on two other tasks: one fine-tuned on the
+    target data, one used as pretrained (the same pretraining run), and a dual on the first."""
+    raw = tomllib.loads(TINY_TOML)
+    raw["data"]["sizes"] = [1]
+    raw["eval"]["instructions"] = ["train"]
+    raw["bench"] = {"enabled": False}
+    raw["pretrain"] = {"tasks": ["button-press-topdown", "handle-press"], "episodes": 1}
+    gen = raw["policy"][1]
+    pretrain = dict(gen["train"])
+    finetune = {k: v for k, v in gen["train"].items() if k not in ("chunk_size", "overrides")}
+    raw["policy"] = [
+        {"name": "broad", "kind": "generalist", "pretrain": pretrain, "train": finetune},
+        {"name": "broad-frozen", "kind": "generalist", "pretrain": pretrain},
+        {**raw["policy"][2], "generalist": "broad"},
+    ]
+    return raw
+
+
+def test_a_pretrained_generalist_is_planned_once_and_fine_tuned_per_size():
+    plan = Plan(parse_config(_pretrain_raw()))
+    collects = [s for s in plan.steps if s.kind == "collect"]
+    assert len(collects) == 2 and {tuple(c.params["tasks"]) for c in collects} >= {
+        ("button-press-topdown", "handle-press")}
+    gens = [s for s in plan.steps if s.kind == "train_generalist"]
+    pre = [s for s in gens if "init" not in s.deps]
+    tuned = [s for s in gens if "init" in s.deps]
+    assert len(pre) == 1 and len(tuned) == 1  # both generalists share one pretraining run
+    assert pre[0].deps["data"].params["tasks"] == ["button-press-topdown", "handle-press"]
+    assert tuned[0].deps["init"] is pre[0] and tuned[0].deps["data"].kind == "subset"
+    dual = next(s for s in plan.steps if s.kind == "train_specialist")
+    assert dual.deps["generalist"] is tuned[0]
+    frozen_eval = next(s for s in plan.steps if s.kind == "eval" and s.labels[0]["policy"] == "broad-frozen")
+    assert frozen_eval.deps["policy"] is pre[0]
+
+
+def test_a_pretrained_generalist_is_fine_tuned_from_its_weights(tmp_path):
+    from robodual.policies.generalist_policy import GeneralistPolicy
+
+    raw = _pretrain_raw()
+    raw["policy"] = raw["policy"][:1]
+    cfg = parse_config(raw)
+    root = tmp_path / "out"
+    run_experiment(cfg, root, InlineExecutor(), progress=False, report=False)
+    plan = Plan(cfg)
+    pre = next(s for s in plan.steps if s.kind == "train_generalist" and "init" not in s.deps)
+    tuned = next(s for s in plan.steps if s.kind == "train_generalist" and "init" in s.deps)
+    policy = GeneralistPolicy.from_pretrained(tuned.directory(root) / "run")
+    assert policy.extra["init_from"].startswith(str(pre.directory(root)))
+    base = GeneralistPolicy.from_pretrained(pre.directory(root) / "run")
+    assert policy.config.to_dict() == base.config.to_dict()
+    assert all(read_done(s.directory(root)) is not None for s in plan.steps)

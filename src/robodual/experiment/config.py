@@ -22,7 +22,7 @@ from typing import Any
 
 POLICY_KINDS = ("specialist", "generalist", "dual")
 #: train-table keys the experiment sets itself (per step), never the user.
-RESERVED_TRAIN_KEYS = ("dataset", "out", "generalist", "cache", "device", "threads")
+RESERVED_TRAIN_KEYS = ("dataset", "out", "generalist", "cache", "device", "threads", "init_from")
 
 
 def _fail(where: str, name: str, expected: str, value: Any) -> None:
@@ -142,6 +142,36 @@ class DataSpec:
     @property
     def largest(self) -> int:
         return self.sizes[-1]
+
+
+@dataclass
+class PretrainSpec:
+    """The generalist's broad pretraining data ([pretrain]): demonstrations of many tasks, the
+    stand-in for a VLA's pretraining, collected once with the target data's cameras and image
+    size (the generalist reads the same views at fine-tuning and evaluation).
+
+    Args:
+        tasks: task names, or "mt10" / "mt50" (Meta-World's benchmark sets).
+        episodes: successful expert episodes per task.
+        seed_start: first collection seed (evaluation seeds from 100000 on stay unseen).
+        max_episode_steps: expert episode horizon (None: the simulator's).
+    """
+
+    tasks: list[str] | str = "mt50"
+    episodes: int = 10
+    seed_start: int = 0
+    max_episode_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        w = "pretrain."
+        if not (isinstance(self.tasks, str) and self.tasks.strip()) and not _str_list(self.tasks):
+            _fail(w, "tasks", 'a non-empty list of task names, or "mt10" / "mt50"', self.tasks)
+        if not (_is_int(self.episodes) and self.episodes > 0):
+            _fail(w, "episodes", "an integer > 0", self.episodes)
+        if not (_is_int(self.seed_start) and self.seed_start >= 0):
+            _fail(w, "seed_start", "an integer >= 0", self.seed_start)
+        if self.max_episode_steps is not None and not (_is_int(self.max_episode_steps) and self.max_episode_steps > 0):
+            _fail(w, "max_episode_steps", "an integer > 0", self.max_episode_steps)
 
 
 @dataclass
@@ -265,7 +295,12 @@ class PolicySpec:
         train: the training budget and settings: fields of the trainer's config
             (`SpecialistTrainConfig` / `GeneralistTrainConfig`: steps, batch_size, lr, preset,
             latency_max, overrides = {model config fields}, ...); dataset, out, generalist, cache,
-            device and threads are set by the experiment.
+            init_from, device and threads are set by the experiment.
+        pretrain: generalist: its training settings on the [pretrain] data (a
+            `GeneralistTrainConfig` table, like train). Then `train` fine-tunes the pretrained
+            generalist on each target data size (from its weights: backend, overrides and
+            chunk_size stay the pretrained ones), or, left empty, the pretrained generalist is
+            used as it is at every size.
     """
 
     name: str
@@ -276,6 +311,7 @@ class PolicySpec:
     sizes: list[int] | None = None
     guidance_scale: float | None = None
     train: dict = field(default_factory=dict)
+    pretrain: dict | None = None
 
     def __post_init__(self) -> None:
         w = f"policy {self.name!r}: " if isinstance(self.name, str) else "policy: "
@@ -298,20 +334,40 @@ class PolicySpec:
         bad = sorted(set(self.train) & set(RESERVED_TRAIN_KEYS))
         if bad:
             _fail(w, f"train.{bad[0]}", "left out (the experiment sets it)", self.train[bad[0]])
-        self.train_config("<dataset>", "<out>")  # every train field checked now, by the trainer's own config
+        if self.pretrain is not None:
+            if self.kind != "generalist":
+                _fail(w, "pretrain", "absent for a specialist or dual policy (only a generalist is pretrained)",
+                      self.pretrain)
+            if not isinstance(self.pretrain, dict):
+                _fail(w, "pretrain", "a table of training settings", self.pretrain)
+            bad = sorted(set(self.pretrain) & set(RESERVED_TRAIN_KEYS))
+            if bad:
+                _fail(w, f"pretrain.{bad[0]}", "left out (the experiment sets it)", self.pretrain[bad[0]])
+            self.train_config("<dataset>", "<out>", table=self.pretrain)
+        # every train field checked now, by the trainer's own config
+        if self.finetunes or self.pretrain is None:
+            self.train_config("<dataset>", "<out>", **({"init_from": "<pretrained>"} if self.finetunes else {}))
 
-    def train_config(self, dataset: str, out: str, **extra):
-        """The trainer's config for this policy at one data size."""
+    @property
+    def finetunes(self) -> bool:
+        """A pretrained generalist that is fine-tuned on the target data (a non-empty train)."""
+        return self.pretrain is not None and bool(self.train)
+
+    def train_config(self, dataset: str, out: str, table: dict | None = None, **extra):
+        """The trainer's config for this policy at one data size (table: the settings, default
+        `train`; `pretrain` for the pretraining run)."""
         from ..training.config import GeneralistTrainConfig, SpecialistTrainConfig
 
+        table = self.train if table is None else table
+        what = "train" if table is self.train else "pretrain"
         cls = GeneralistTrainConfig if self.kind == "generalist" else SpecialistTrainConfig
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(self.train) - known)
+        unknown = sorted(set(table) - known)
         if unknown:
-            raise ValueError(f"experiment config: policy {self.name!r}: unknown train setting(s) {unknown} "
+            raise ValueError(f"experiment config: policy {self.name!r}: unknown {what} setting(s) {unknown} "
                              f"for {cls.__name__}")
         try:
-            return cls(dataset=dataset, out=out, **self.train, **extra)
+            return cls(dataset=dataset, out=out, **table, **extra)
         except ValueError as e:
             raise ValueError(f"experiment config: policy {self.name!r}: {e}") from None
         except TypeError as e:
@@ -328,6 +384,7 @@ class ExperimentConfig:
         eval: the evaluation ([eval]).
         bench: the control-rate benchmark ([bench]).
         policies: the policies ([[policy]]), at least one.
+        pretrain: the generalists' pretraining data ([pretrain]; None: no generalist is pretrained).
         source: the file it was read from (relative instruction files resolve against it).
     """
 
@@ -337,6 +394,7 @@ class ExperimentConfig:
     bench: BenchSpec
     policies: list[PolicySpec]
     source: str | None = None
+    pretrain: PretrainSpec | None = None
 
     def __post_init__(self) -> None:
         if not self.policies:
@@ -358,6 +416,8 @@ class ExperimentConfig:
             if p.generalist is not None and not set(self.sizes_of(p)) <= set(self.sizes_of(by[p.generalist])):
                 _fail(w, "sizes", f"sizes its generalist {p.generalist!r} is trained at "
                       f"{self.sizes_of(by[p.generalist])}", self.sizes_of(p))
+            if p.pretrain is not None and self.pretrain is None:
+                _fail(w, "pretrain", "absent without a [pretrain] section (the data it pretrains on)", p.pretrain)
         if self.eval.opposite:
             from ..evaluation.robustness import opposite_task
 
@@ -389,7 +449,7 @@ def parse_config(raw: dict, source: str | None = None) -> ExperimentConfig:
     """An `ExperimentConfig` from the parsed document (a dict of tables)."""
     if not isinstance(raw, dict):
         raise ValueError("experiment config: the document must be a table of sections")
-    sections = {"experiment", "data", "eval", "bench", "policy"}
+    sections = {"experiment", "data", "pretrain", "eval", "bench", "policy"}
     unknown = sorted(set(raw) - sections)
     if unknown:
         raise ValueError(f"experiment config: unknown section(s) {unknown}; expected some of {sorted(sections)}")
@@ -403,6 +463,7 @@ def parse_config(raw: dict, source: str | None = None) -> ExperimentConfig:
         bench=_build(BenchSpec, raw.get("bench"), "bench."),
         policies=[_build(PolicySpec, p, f"policy[{i}].") for i, p in enumerate(policies)],
         source=source,
+        pretrain=None if raw.get("pretrain") is None else _build(PretrainSpec, raw.get("pretrain"), "pretrain."),
     )
 
 

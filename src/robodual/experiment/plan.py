@@ -119,14 +119,39 @@ class Plan:
                    for n in d.sizes}
         trained: dict[tuple[str, int], Step] = {}
         caches: dict[tuple[str, int, str], Step] = {}
+        pretrain_data = None
+        if cfg.pretrain is not None and any(p.pretrain is not None for p in cfg.policies):
+            from ..envs import resolve_tasks
+
+            pt = cfg.pretrain
+            tasks = resolve_tasks(d.env, pt.tasks if isinstance(pt.tasks, str) else ",".join(pt.tasks))
+            pretrain_data = self._add(Step("collect", {
+                "env": d.env, "tasks": tasks, "cameras": d.cameras, "image_size": d.image_size,
+                "episodes": pt.episodes, "seed_start": pt.seed_start, "max_episode_steps": pt.max_episode_steps,
+            }, title=f"collect {pt.episodes} demos x {len(tasks)} tasks (pretraining)", units=pt.episodes * len(tasks)))
         by_name = {p.name: p for p in cfg.policies}
         order = sorted(cfg.policies, key=lambda p: p.kind != "generalist")  # generalists first
         for p in order:
             for n in cfg.sizes_of(p):
                 label = {"policy": p.name, "size": n}
-                train = p.train_config("<dataset>", "<out>")
+                if p.pretrain is None:
+                    train = p.train_config("<dataset>", "<out>")
                 # the settings as written (a default is covered by robodual's version in the hash)
                 params = dict(p.train)
+                if p.kind == "generalist" and p.pretrain is not None:
+                    pre_cfg = p.train_config("<dataset>", "<out>", table=p.pretrain)
+                    pre = self._add(Step("train_generalist", {"train": dict(p.pretrain)}, {"data": pretrain_data},
+                                         title=f"pretrain generalist {p.name}", units=pre_cfg.steps),
+                                    {"policy": p.name, "pretrain": True})
+                    if not p.finetunes:  # the pretrained generalist as it is, at every size
+                        trained[p.name, n] = self._add(pre, label)
+                        continue
+                    ft = p.train_config("<dataset>", "<out>", init_from="<pretrained>")
+                    trained[p.name, n] = self._add(Step("train_generalist", {"train": params},
+                                                        {"data": subsets[n], "init": pre},
+                                                        title=f"fine-tune generalist {p.name} @ {n}",
+                                                        units=ft.steps), label)
+                    continue
                 if p.kind == "generalist":
                     trained[p.name, n] = self._add(Step("train_generalist", {"train": params}, {"data": subsets[n]},
                                                         title=f"train generalist {p.name} @ {n}",

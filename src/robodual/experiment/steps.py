@@ -121,7 +121,10 @@ def run_train_generalist(sd: Path, params: dict, deps: dict, device: str, thread
     from ..training.train_generalist import train_generalist
 
     run = sd / "run"
-    tc = _train_config(GeneralistTrainConfig, params, _output(sd.parent, deps["data"], "dataset"), run, device, threads)
+    # fine-tuning a pretrained generalist ("init": its pretraining step)
+    extra = {"init_from": str(_output(sd.parent, deps["init"], "policy"))} if "init" in deps else {}
+    tc = _train_config(GeneralistTrainConfig, params, _output(sd.parent, deps["data"], "dataset"), run, device,
+                       threads, **extra)
     final = train_generalist(tc, resume=(run / "train_config.json").is_file(), progress=False)
     return {"run": run, "policy": final}
 
