@@ -150,3 +150,13 @@ def test_missing_onnxruntime_means_fast(monkeypatch):
     assert resolve_inference(model, make_scheduler(model.cfg), "auto", cond) == "fast"
     with pytest.raises(ValueError, match="onnxruntime is not installed"):
         diffusion.resolve_inference(model, make_scheduler(model.cfg), "ort", cond)
+
+
+def test_the_graph_leaves_the_model_mode_alone_and_runs_under_inference_mode():
+    model = model_of()
+    model.train()  # no dropout in the tiny config: the fast path and the graph cover it
+    cond = make_cond(B=1, L=5)
+    with torch.inference_mode():
+        ref, got = both(model, cond, 3.0)
+    assert model.training
+    assert (got - ref).abs().max() < TOL

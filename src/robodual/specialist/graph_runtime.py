@@ -140,6 +140,7 @@ def export_onnx(step: ControlStep, args: tuple, path: str | Path, exporter: str 
             q.setLevel(logging.ERROR)
         with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
             warnings.simplefilter("ignore")  # tracer and deprecation warnings: callers check the graph
+            args = tuple(a.clone() for a in args)  # normal tensors even when the caller is in inference mode
             kwargs: dict[str, Any] = dict(input_names=step.input_names, output_names=["actions"],
                                           opset_version=OPSET, external_data=False)
             if exporter == "dynamo":
@@ -284,8 +285,10 @@ def sample_graph(model: nn.Module, scheduler, cond: SpecialistCondition, x: torc
         if sess is None:
             step = ControlStep(model, cfg, scheduler, latents=flags["latents"],
                                generalist_actions=flags["generalist_actions"],
-                               guidance_scale=guidance_scale, num_inference_steps=num_inference_steps).eval()
-            args = tuple(t.detach().clone() for t in inputs)
+                               guidance_scale=guidance_scale, num_inference_steps=num_inference_steps)
+            # (not .eval(): that would switch the caller's model; the exporter traces in eval mode
+            # and restores the mode, and `graph_refusal` has ruled out active dropout)
+            args = tuple(t.detach() for t in inputs)
             with tempfile.TemporaryDirectory(prefix="robodual-graph-") as tmp:
                 path = Path(tmp) / "control_step.onnx"
                 export_onnx(step, args, path)
