@@ -136,7 +136,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
                 runtime.channel.wait_ready(600)
         stepper = PolicyStepper(policy, runtime, state_margin=a.state_margin,
                                 max_instruction_chars=a.max_instruction_chars)
-        stepper.warm_up()  # the robot's first tick should not load the text encoder
+        stepper.warm_up()  # the robot's first tick should not load the text encoder or export the graph
         server = PolicyServer(stepper, host=a.host, token=token, sock=sock, hello_timeout_s=a.hello_timeout,
                               idle_timeout_s=a.idle_timeout or None, max_pending=a.max_pending,
                               insecure_no_token=a.insecure_no_token)
