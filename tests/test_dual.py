@@ -13,7 +13,7 @@ from helpers import CAM
 
 from robodual.data.sampler import ChunkSampler
 from robodual.policies.base import from_pretrained
-from robodual.policies.conditioning import latency_pairs, shifted_window
+from robodual.policies.conditioning import latency_pairs, latency_pairs_generalist_first, shifted_window
 from robodual.policies.dual_policy import DualPolicy
 from robodual.runtime import StaleGeneralistError, make_runtime
 from robodual.training.config import SpecialistTrainConfig
@@ -69,6 +69,36 @@ def test_latency_pairs_train_every_frame_equally_and_tau_is_independent_of_posit
         assert np.abs(counts - 1 / (k_g + 1)).max() < 0.03, p
     assert abs(np.corrcoef(pos[late], tau[late])[0, 1]) < 0.01  # ... and uncorrelated with it
     assert np.all(tau[~late] <= pos[~late])  # near the start it is clipped, never past the episode
+
+
+def test_the_generalist_first_ablation_pairing_reproduces_the_released_codes_skew():
+    """latency_pairing="generalist" (the ablation arm): t uniform, s = t + tau clipped at the
+    episode's end. Its specialist frames are skewed (first ~1/(k_g+1), last ~1 + k_g/2 times
+    uniform: 0.11 and 5 times at k_g 8), the pairs stay in one episode, and t = s - tau."""
+    length, k_g, n = 30, 8, 300_000
+    episode_end = np.repeat([length, 2 * length], length)
+    episode_start = episode_end - length
+    rng = np.random.default_rng(0)
+    t = rng.integers(0, 2 * length, size=n)
+    s, tau = latency_pairs_generalist_first(t, episode_end, k_g, rng)
+    assert np.array_equal(s - tau, t) and tau.min() >= 0 and tau.max() <= k_g
+    assert np.all(s < episode_end[t]) and np.all(s >= episode_start[t])
+    hist = np.bincount(s, minlength=2 * length) / (n / (2 * length))
+    assert abs(hist[0] - 1 / (k_g + 1)) < 0.03 and abs(hist[length - 1] - (1 + k_g / 2)) < 0.2
+    # the default pairing on the same draws is uniform over the specialist's frames
+    s2, tau2 = t, latency_pairs(t, episode_start, k_g, rng)[1]
+    assert np.abs(np.bincount(s2, minlength=2 * length) / (n / (2 * length)) - 1).max() < 0.05
+
+
+def test_a_dual_specialist_trains_with_the_generalist_first_pairing(dual, tmp_path):
+    run = tmp_path / "run"
+    train_specialist(SpecialistTrainConfig(dataset=str(dual["dataset"]), out=str(run), steps=2, batch_size=4,
+                                           save_every=2, logger="none", random_shift=0, overrides=dict(SPEC_TINY),
+                                           generalist=str(dual["generalist_run"]), cache=str(dual["cache"]),
+                                           latency_pairing="generalist"), progress=False)
+    saved = json.loads((run / "train_config.json").read_text())
+    assert saved["latency_pairing"] == "generalist"
+    assert isinstance(from_pretrained(run), DualPolicy)
 
 
 def test_batched_window_matches_the_scalar_one():

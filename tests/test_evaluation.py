@@ -414,3 +414,33 @@ def test_dual_runtimes_stay_independent_across_parallel_envs(dual):
     parallel = _run(p, 3, seeds, key=CAM, max_steps=10)
     _same_episodes(serial, parallel)
     assert p.runtime.specialist is base.specialist  # the runtime is given back as it was
+
+
+def test_timestep_spacing_is_an_evaluation_time_override():
+    """--timestep-spacing leading re-builds the sampler's schedule ([80..0] instead of [99..19]),
+    changes the action, and is refused when it names no spacing."""
+    import torch
+
+    from robodual.evaluation.config import EvalConfig
+
+    policy = _tiny_text_policy()
+    policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
+    assert policy.scheduler.timesteps.tolist() == [99, 79, 59, 39, 19]
+    rng = np.random.default_rng(0)
+    obs = {"observation.images.topview": rng.integers(0, 256, (16, 16, 3), dtype=np.uint8),
+           "observation.state": np.zeros(4, np.float32)}
+
+    def act():
+        policy.reset()
+        torch.manual_seed(0)
+        return policy.select_action(obs, "open the drawer")
+
+    before = act()
+    policy.set_timestep_spacing("leading")
+    policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
+    assert policy.scheduler.timesteps.tolist() == [80, 60, 40, 20, 0]
+    assert not np.allclose(before, act())
+    with pytest.raises(ValueError, match="timestep_spacing must be one of"):
+        policy.set_timestep_spacing("first")
+    with pytest.raises(ValueError, match="timestep_spacing must be 'leading' or 'trailing' or 'linspace'"):
+        EvalConfig(policy="p", tasks="t", out="o", timestep_spacing="first")

@@ -62,6 +62,11 @@ def tiny(tmp_path_factory):
     (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][1].update(pretrain={"steps": 2})),
      "policy 'generalist': train config: chunk_size must be unset with init_from"),  # fine-tuning keeps the pretrained config
     (lambda r: r.update(pretrain={"tasks": [], "episodes": 1}), "pretrain.tasks must be a non-empty list"),
+    (lambda r: r["policy"][0].update(timestep_spacing="first"), "policy 'specialist': timestep_spacing must be one of"),
+    (lambda r: r["policy"][1].update(timestep_spacing="leading"), "policy 'generalist': timestep_spacing must be one of"),
+    (lambda r: r["policy"][0].update(staleness_limit=4), "policy 'specialist': staleness_limit must be an integer > 0 "
+     "ticks, for a dual policy"),
+    (lambda r: r["policy"][0]["train"].update(latency_pairing="t"), "latency_pairing must be specialist or generalist"),
 ])
 def test_bad_configs_are_refused_naming_the_field(edit, message):
     raw = _raw()
@@ -115,6 +120,17 @@ def test_the_plan_shares_steps_and_hashes_only_inputs():
     plan2 = Plan(parse_config(raw))
     assert len([s for s in plan2.steps if s.kind == "train_specialist"]) == 5
     assert len([s for s in plan2.steps if s.kind == "eval"]) == 10 + 1
+    # so do evaluation-time spacing and staleness variants; setting them changes only their evaluation
+    raw["policy"].append({**raw["policy"][2], "name": "dual-leading", "ablates": "dual", "timestep_spacing": "leading",
+                          "staleness_limit": 7, "sizes": [2]})
+    plan3 = Plan(parse_config(raw))
+    assert len([s for s in plan3.steps if s.kind == "train_specialist"]) == 5
+    evals = {s.title: s for s in plan3.steps if s.kind == "eval"}
+    assert len(evals) == 10 + 2
+    lead = evals["eval dual-leading @ 2 (train)"]
+    assert lead.params["timestep_spacing"] == "leading" and lead.params["staleness_limit"] == 7
+    assert lead.deps["policy"].hash == evals["eval dual @ 2 (train)"].deps["policy"].hash
+    assert "timestep_spacing" not in evals["eval dual @ 2 (train)"].params  # unchanged hashes elsewhere
 
 
 def test_subsets_are_nested_and_fixed_by_the_seed():

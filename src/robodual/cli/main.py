@@ -315,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="roll out a policy in simulation")
     add_config_args(e, EvalConfig, choices={"runtime": ["simulated", "sync"],
-                                            "inference": ["auto", "ort", "fast", "eager"]})
+                                            "inference": ["auto", "ort", "fast", "eager"],
+                                            "timestep_spacing": ["trailing", "leading", "linspace"]})
     e.set_defaults(fn=cmd_eval)
 
     b = sub.add_parser("bench", help="measure speed")

@@ -37,6 +37,8 @@ class EvalConfig:
             after the other). Every episode's scene and sampling noise come from its seed alone,
             so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
+        timestep_spacing: override which training steps DDIM sampling visits ("trailing", the
+            default of new checkpoints; "leading", diffusers' default; "linspace").
         inference: how the specialist samples: "auto" (default: the ONNX graph on a CPU with
             onnxruntime, else the fast path), "ort", "fast" or "eager" (see
             `specialist.diffusion.sample`); eval_info.json records it.
@@ -67,6 +69,7 @@ class EvalConfig:
     video_camera: str | None = None
     num_envs: int = 1
     guidance_scale: float | None = None
+    timestep_spacing: str | None = None
     inference: str = "auto"
     replan_every: int | None = None
     runtime: str | None = None
@@ -91,7 +94,11 @@ class EvalConfig:
         need(self.max_steps is None or self.max_steps > 0, "max_steps", "> 0")
         need(self.guidance_scale is None or (math.isfinite(self.guidance_scale) and self.guidance_scale >= 0),
              "guidance_scale", "a finite number >= 0")
+        from ..specialist.configuration import TIMESTEP_SPACINGS
         from ..specialist.diffusion import INFERENCE_MODES
+
+        need(self.timestep_spacing is None or self.timestep_spacing in TIMESTEP_SPACINGS, "timestep_spacing",
+             " or ".join(repr(m) for m in TIMESTEP_SPACINGS))
 
         need(self.inference in INFERENCE_MODES, "inference", " or ".join(repr(m) for m in INFERENCE_MODES))
         need(self.runtime in (None, "simulated", "sync"), "runtime",
@@ -138,8 +145,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     specialist = getattr(policy, "specialist", policy)  # a dual policy's, or the specialist itself
     if hasattr(specialist, "inference"):
         specialist.inference = cfg.inference
-    elif cfg.inference != "auto":
-        raise ValueError(f"--inference {cfg.inference}: a {policy.kind} policy has no specialist to sample")
+        if cfg.timestep_spacing is not None:
+            specialist.set_timestep_spacing(cfg.timestep_spacing)
+    elif cfg.inference != "auto" or cfg.timestep_spacing is not None:
+        flag = f"--inference {cfg.inference}" if cfg.inference != "auto" else f"--timestep-spacing {cfg.timestep_spacing}"
+        raise ValueError(f"{flag}: a {policy.kind} policy has no specialist to sample")
     if cfg.replan_every is not None:
         if policy.kind != "generalist":
             raise ValueError("--replan-every applies to generalist-only policies")
@@ -159,10 +169,13 @@ def run_eval(cfg: EvalConfig) -> dict:
                                 generalist_every=cfg.generalist_every, generalist_latency_s=cfg.generalist_latency)
 
         policy = RuntimePolicy(dual, factory(), mode, factory=factory)
+    extra = {"instructions": cfg.instructions, "inference": cfg.inference}
+    if cfg.timestep_spacing is not None:
+        extra["timestep_spacing"] = cfg.timestep_spacing
     info = evaluate(
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
         seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,
-        num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra={"instructions": cfg.instructions, "inference": cfg.inference},
+        num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra=extra,
     )
     if cfg.opposite:
         # a file: its entries for the opposite tasks (those not in it: their training instruction)

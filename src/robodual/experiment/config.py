@@ -7,7 +7,9 @@ Layout (TOML; YAML has the same keys)::
     [data]         env, tasks, cameras, image_size, episodes, sizes, subset_seed, seed_start
     [eval]         episodes, seed_start, max_steps, instructions, videos, runtime, control_hz
     [bench]        enabled, generalist, preset, seconds, ...
-    [[policy]]     name, kind, generalist, ablates, label, sizes, guidance_scale, train = {...}
+    [pretrain]     tasks, episodes, seed_start, max_episode_steps
+    [[policy]]     name, kind, generalist, ablates, label, sizes, guidance_scale, timestep_spacing,
+                   staleness_limit, train = {...}, pretrain = {...}
 
 See `experiments/claims_metaworld.toml` for a full example.
 """
@@ -292,6 +294,10 @@ class PolicySpec:
         sizes: data sizes to train it at (None: every size of [data]; each must be one of them).
         guidance_scale: evaluation-time classifier-free guidance scale (None: the checkpoint's);
             policies differing only in it share their training.
+        timestep_spacing: evaluation-time DDIM spacing, "trailing", "leading" or "linspace" (None:
+            the checkpoint's); like guidance_scale, it shares the training.
+        staleness_limit: dual: evaluation-time ticks after which a stale generalist makes the robot
+            hold (None: the checkpoint's latency_max, what training covered).
         train: the training budget and settings: fields of the trainer's config
             (`SpecialistTrainConfig` / `GeneralistTrainConfig`: steps, batch_size, lr, preset,
             latency_max, overrides = {model config fields}, ...); dataset, out, generalist, cache,
@@ -310,6 +316,8 @@ class PolicySpec:
     label: str | None = None
     sizes: list[int] | None = None
     guidance_scale: float | None = None
+    timestep_spacing: str | None = None
+    staleness_limit: int | None = None
     train: dict = field(default_factory=dict)
     pretrain: dict | None = None
 
@@ -329,6 +337,15 @@ class PolicySpec:
             _fail(w, "guidance_scale", "a number >= 0 (1: no guidance)", self.guidance_scale)
         if self.kind == "generalist" and self.guidance_scale is not None:
             _fail(w, "guidance_scale", "absent for a generalist policy (it has no guidance)", self.guidance_scale)
+        from ..specialist.configuration import TIMESTEP_SPACINGS
+
+        if self.timestep_spacing is not None and (self.kind == "generalist"
+                                                  or self.timestep_spacing not in TIMESTEP_SPACINGS):
+            _fail(w, "timestep_spacing", f"one of {TIMESTEP_SPACINGS}, for a specialist or dual policy",
+                  self.timestep_spacing)
+        if self.staleness_limit is not None and (self.kind != "dual" or not _is_int(self.staleness_limit)
+                                                 or self.staleness_limit <= 0):
+            _fail(w, "staleness_limit", "an integer > 0 ticks, for a dual policy", self.staleness_limit)
         if not isinstance(self.train, dict):
             _fail(w, "train", "a table of training settings", self.train)
         bad = sorted(set(self.train) & set(RESERVED_TRAIN_KEYS))

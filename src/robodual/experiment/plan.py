@@ -205,6 +205,11 @@ class Plan:
                 raise ValueError(f"experiment config: eval.instructions: cannot read the JSON file {path}: {err}") from None
         if p.kind == "dual":
             params.update(runtime=e.runtime, control_hz=e.control_hz, generalist_latency=e.generalist_latency)
+        # evaluation-time overrides, set only when given: the other evaluations keep their hashes
+        if p.timestep_spacing is not None:
+            params["timestep_spacing"] = p.timestep_spacing
+        if p.staleness_limit is not None:
+            params["staleness_limit"] = p.staleness_limit
         if e.opposite and spec != e.instructions[0]:
             params["opposite"] = True  # set only when on: the other evaluations keep their hashes
         return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",

@@ -6,6 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+#: How latency-aware training pairs frames (SpecialistTrainConfig.latency_pairing).
+LATENCY_PAIRINGS = ("specialist", "generalist")
+
 
 def shifted_window(
     gen_actions: torch.Tensor, age: int | torch.Tensor, chunk_size: int
@@ -54,3 +57,20 @@ def latency_pairs(
     tau = rng.integers(0, max_offset + 1, size=len(frames))
     tau = np.minimum(tau, frames - episode_start[frames]).astype(np.int64)
     return frames - tau, tau
+
+
+def latency_pairs_generalist_first(
+    frames: np.ndarray, episode_end: np.ndarray, max_offset: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's released code's pairing, kept only as an ablation arm: `frames` are the
+    generalist's frames t (drawn uniformly), tau is uniform in [0, max_offset] and the specialist
+    sees s = t + tau clipped to the episode's last frame. It skews the specialist's frames towards
+    episode ends (the first frame is drawn 1 / (max_offset + 1) as often as uniform, the last one
+    1 + max_offset / 2 times), and clipped samples have tau correlated with the end.
+    Returns (s, tau) with tau = s - t."""
+    if max_offset < 0:
+        raise ValueError(f"latency augmentation: max offset must be >= 0, got {max_offset}")
+    frames = np.asarray(frames, dtype=np.int64)
+    tau = rng.integers(0, max_offset + 1, size=len(frames))
+    s = np.minimum(frames + tau, episode_end[frames] - 1).astype(np.int64)
+    return s, s - frames

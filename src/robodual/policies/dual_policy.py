@@ -74,6 +74,9 @@ class DualPolicy:
     def set_guidance_scale(self, scale: float) -> None:
         self.specialist.set_guidance_scale(scale)
 
+    def set_timestep_spacing(self, spacing: str) -> None:
+        self.specialist.set_timestep_spacing(spacing)
+
     @property
     def image_size(self) -> int:
         return self.specialist.image_size

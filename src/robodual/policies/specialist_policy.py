@@ -214,6 +214,17 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
             raise ValueError(f"guidance_scale must be a finite number >= 0, got {scale}")
         self.config.specialist.guidance_scale = scale
 
+    def set_timestep_spacing(self, spacing: str) -> None:
+        """Which of the training steps sampling visits (`SpecialistConfig.timestep_spacing`):
+        "trailing" (default, starts at the last training step), "leading" (diffusers' DDIM
+        default) or "linspace". A deploy-time choice: training draws every step either way."""
+        from ..specialist.configuration import TIMESTEP_SPACINGS
+
+        if spacing not in TIMESTEP_SPACINGS:
+            raise ValueError(f"timestep_spacing must be one of {TIMESTEP_SPACINGS}, got {spacing!r}")
+        self.config.specialist.timestep_spacing = spacing
+        self.scheduler = make_scheduler(self.config.specialist)
+
     # --- conditioning: the one builder of training and inference ------------------------------
     def generalist_actions_to_specialist(self, actions: torch.Tensor) -> torch.Tensor:
         """Generalist bin centres (normalised by the generalist's stats) -> the specialist's action

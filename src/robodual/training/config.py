@@ -157,16 +157,25 @@ class SpecialistTrainConfig(TrainConfig):
         cache: the generalist's outputs on the dataset (robodual cache generalist); without it the
             generalist runs on the fly (slow).
         latency_max: latency-aware augmentation, the largest offset tau in ticks (None: k_g; 0: off).
+        latency_pairing: "specialist" (default): the specialist's frame s is drawn uniformly and the
+            generalist's is s - tau; "generalist": the paper's released code's pairing, the
+            generalist's frame t uniform and s = t + tau clipped at the episode's end (skews s
+            towards episode ends; an ablation arm).
     """
 
     preset: str = "cpu"
     generalist: str | None = None
     cache: str | None = None
     latency_max: int | None = None
+    latency_pairing: str = "specialist"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from ..policies.conditioning import LATENCY_PAIRINGS
+
         _check(self.preset in ("paper", "cpu"), "preset", "paper or cpu", self.preset)
+        _check(self.latency_pairing in LATENCY_PAIRINGS, "latency_pairing", " or ".join(LATENCY_PAIRINGS),
+               self.latency_pairing)
         if self.cache and not self.generalist:
             raise ValueError("train config: cache needs generalist (the run that made the cache)")
         _check(self.latency_max is None or (_is_int(self.latency_max) and self.latency_max >= 0), "latency_max",

@@ -12,7 +12,7 @@ import torch
 from ..common.images import images_to_tensor
 from ..data import LeRobotDataset
 from ..data.sampler import ChunkSampler
-from ..policies.conditioning import latency_pairs
+from ..policies.conditioning import latency_pairs, latency_pairs_generalist_first
 from ..policies.specialist_policy import GENERALIST_ACTION_STATS, SpecialistPolicy, SpecialistPolicyConfig
 from ..specialist.configuration import preset
 from .augment import random_shift
@@ -115,8 +115,13 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
             # denoises the actions from s on, conditioned on the output of the generalist for
             # frame t = s - tau through the shifted window; with instruction augmentation, for a
             # phrasing of t's task drawn per sample (after the other draws).
-            s = sampler.draw(tc.batch_size, rng)  # this rank's shard
-            t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
+            if tc.latency_pairing == "generalist":  # the ablation arm: t uniform, s = t + tau
+                s, tau = latency_pairs_generalist_first(sampler.draw(tc.batch_size, rng), sampler.episode_end,
+                                                        latency_max, rng)
+                t = s - tau
+            else:
+                s = sampler.draw(tc.batch_size, rng)  # this rank's shard
+                t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
             b = sampler.gather(s)
             cond = {"generalist": gsrc.outputs(t, columns, rng), "age": torch.as_tensor(tau, device=device)}
         return {
