@@ -1,4 +1,4 @@
-"""Why does classifier-free guidance help or hurt a specialist? Offline, on demonstrations it never saw.
+"""Why does classifier-free guidance help or hurt a specialist or dual policy? Offline, on unseen demos.
 
 For every frame of a held-out dataset (e.g. expert episodes collected on evaluation seeds), the
 specialist samples its action chunk from the same initial noise at several guidance scales
@@ -15,7 +15,10 @@ the script reports, per task and scale:
   chunk's error against the expert's *when the opposite instruction is given* on the same frame,
   so ``mse(opposite instruction) - mse(own)`` measures how much the instruction steers the chunk;
 * ``cond_uncond_gap``: mean |conditional - unconditional| chunk difference (what guidance
-  amplifies by scale - 1).
+  amplifies by scale - 1);
+* dual policies: the generalist runs on every frame (fresh, age 0) and its output conditions the
+  specialist; ``generalist_mse`` is the error of its own discretized chunk (the steps it covers),
+  and ``opposite_mse`` gives the generalist the opposite instruction.
 
 Usage:
     python benchmarks/diagnose_guidance.py --policy RUN --dataset HELDOUT [--scales 0,1,2,3]
@@ -36,7 +39,7 @@ import torch
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", required=True, help="a specialist-only training run or policy directory")
+    ap.add_argument("--policy", required=True, help="a specialist-only or dual training run or policy directory")
     ap.add_argument("--dataset", required=True, help="a LeRobot dataset the policy was not trained on")
     ap.add_argument("--scales", default="0,1,2,3", help="guidance scales, comma list (0: unconditional)")
     ap.add_argument("--max-frames-per-task", type=int, default=400)
@@ -53,15 +56,18 @@ def main(argv: list[str] | None = None) -> dict:
     from robodual.policies import from_pretrained
     from robodual.specialist.diffusion import sample
 
-    policy = from_pretrained(args.policy)
-    if policy.kind != "specialist" or policy.config.is_dual:
-        sys.exit("diagnose_guidance: needs a specialist-only policy (instruction-conditioned)")
+    loaded = from_pretrained(args.policy)
+    if loaded.kind not in ("specialist", "dual"):
+        sys.exit(f"diagnose_guidance: needs a specialist-only or dual policy, got a {loaded.kind} one")
+    dual = loaded.kind == "dual"
+    policy = loaded.specialist if dual else loaded  # the specialist samples; a dual's generalist conditions it
     spec = policy.config.specialist
+    image_keys = list(loaded.image_keys)
     scales = [float(s) for s in args.scales.split(",")]
     ds = LeRobotDataset(args.dataset)
-    keys = [*policy.image_keys, policy.state_key, policy.config.action_key, "episode_index", "task_index"]
+    keys = [*image_keys, policy.state_key, policy.config.action_key, "episode_index", "task_index"]
     cols = ds.load_columns(keys)
-    sampler = ChunkSampler(cols, image_keys=policy.image_keys, state_key=policy.state_key,
+    sampler = ChunkSampler(cols, image_keys=image_keys, state_key=policy.state_key,
                            action_key=policy.config.action_key, chunk_size=spec.chunk_size)
     tasks = list(ds.tasks)
     task_of = np.asarray(cols["task_index"]).reshape(-1)
@@ -70,11 +76,20 @@ def main(argv: list[str] | None = None) -> dict:
     rng = np.random.default_rng(args.seed)
     acc: dict[str, dict[float, dict[str, list[float]]]] = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     gaps: dict[str, list[float]] = defaultdict(list)
+    gen_err: dict[str, list[float]] = defaultdict(list)  # dual: the generalist's own chunk
     expert_sat: dict[str, list[float]] = defaultdict(list)  # the demonstrations' own saturation
     astats = policy.stats[policy.config.action_key]
 
     def chunks(cond, noise, scale):
         return sample(policy.model, policy.scheduler, cond, noise=noise, guidance_scale=scale, inference="eager")
+
+    def condition(state, images, instruction, n):
+        if not dual:
+            return policy.build_condition(state, images, [instruction] * n), None
+        gimgs = {k: torch.as_tensor(images[k]) for k in loaded.generalist.config.image_keys}
+        with torch.no_grad():
+            out = loaded.generalist.generate(gimgs, [instruction] * n)
+        return policy.build_condition(state, images, generalist=out, age=0), out
 
     for ti, task in enumerate(tasks):
         frames = np.flatnonzero(task_of == ti)
@@ -88,17 +103,22 @@ def main(argv: list[str] | None = None) -> dict:
             idx = frames[start:start + args.batch]
             b = sampler.gather(idx)
             state = torch.as_tensor(b["state"])
-            images = {k: b[k] for k in policy.image_keys}
+            images = {k: b[k] for k in image_keys}
             target = astats.normalize(torch.as_tensor(b["actions"]))
             mask = torch.as_tensor(b["action_mask"]).bool()
             expert_sat[name].append(float((target[mask].abs() >= 0.999).float().mean()))
             g = torch.Generator().manual_seed(args.seed + start)
             noise = torch.randn(len(idx), spec.chunk_size, spec.action_dim, generator=g)
-            cond = policy.build_condition(state, images, [task] * len(idx))
+            cond, gout = condition(state, images, task, len(idx))
+            if gout is not None:
+                ga = policy.generalist_actions_to_specialist(gout.actions)
+                steps = min(ga.shape[1], spec.chunk_size)
+                gerr = ((ga[:, :steps] - target[:, :steps]) ** 2).mean(-1)
+                gen_err[name].append(float(gerr[mask[:, :steps]].mean()))
             out = {s: chunks(cond, noise, s) for s in scales}
             if 0.0 in out and 1.0 in out:
                 gaps[name].append(float((out[1.0] - out[0.0]).abs().mean()))
-            ocond = policy.build_condition(state, images, [opp_instr] * len(idx)) if opp_instr else None
+            ocond = condition(state, images, opp_instr, len(idx))[0] if opp_instr else None
             for s, x in out.items():
                 err = ((x - target) ** 2).mean(-1)
                 a = acc[name][s]
@@ -111,13 +131,14 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"diagnose_guidance: {name}: {len(frames)} frames", file=sys.stderr)
 
     result = {
-        "policy": str(args.policy), "dataset": str(args.dataset), "scales": scales,
+        "policy": str(args.policy), "kind": loaded.kind, "dataset": str(args.dataset), "scales": scales,
         "guided_conditions": list(spec.guided_conditions), "timestep_spacing": spec.timestep_spacing,
         "clip_sample": spec.clip_sample, "frames_per_task": args.max_frames_per_task,
         "per_task": {
             t: {
                 **{f"scale_{s:g}": {k: round(float(np.mean(v)), 5) for k, v in per.items()} for s, per in by_scale.items()},
                 **({"cond_uncond_gap": round(float(np.mean(gaps[t])), 5)} if gaps[t] else {}),
+                **({"generalist_mse": round(float(np.mean(gen_err[t])), 5)} if gen_err[t] else {}),
                 "expert_saturated": round(float(np.mean(expert_sat[t])), 5),
             }
             for t, by_scale in acc.items()
