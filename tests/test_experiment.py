@@ -67,6 +67,9 @@ def tiny(tmp_path_factory):
     (lambda r: r["policy"][0].update(staleness_limit=4), "policy 'specialist': staleness_limit must be an integer > 0 "
      "ticks, for a dual policy"),
     (lambda r: r["policy"][0]["train"].update(latency_pairing="t"), "latency_pairing must be specialist or generalist"),
+    (lambda r: r["policy"][0].update(evaluate=False), "policy 'specialist': evaluate must be true unless it is the "
+     "generalist of a dual policy"),
+    (lambda r: r["policy"][1].update(evaluate="no"), "policy 'generalist': evaluate must be true or false"),
 ])
 def test_bad_configs_are_refused_naming_the_field(edit, message):
     raw = _raw()
@@ -131,6 +134,11 @@ def test_the_plan_shares_steps_and_hashes_only_inputs():
     assert lead.params["timestep_spacing"] == "leading" and lead.params["staleness_limit"] == 7
     assert lead.deps["policy"].hash == evals["eval dual @ 2 (train)"].deps["policy"].hash
     assert "timestep_spacing" not in evals["eval dual @ 2 (train)"].params  # unchanged hashes elsewhere
+    # a generalist trained only for its dual policies: its evaluations go, the rest stays as it was
+    raw["policy"][1]["evaluate"] = False
+    plan4 = Plan(parse_config(raw))
+    assert [s.hash for s in plan4.steps] == [s.hash for s in plan3.steps if not s.title.startswith("eval generalist")]
+    assert len(plan4.steps) < len(plan3.steps)
 
 
 def test_subsets_are_nested_and_fixed_by_the_seed():

@@ -9,7 +9,7 @@ Layout (TOML; YAML has the same keys)::
     [bench]        enabled, generalist, preset, seconds, ...
     [pretrain]     tasks, episodes, seed_start, max_episode_steps
     [[policy]]     name, kind, generalist, ablates, label, sizes, guidance_scale, timestep_spacing,
-                   staleness_limit, train = {...}, pretrain = {...}
+                   staleness_limit, evaluate, train = {...}, pretrain = {...}
 
 See `experiments/claims_metaworld.toml` for a full example.
 """
@@ -298,6 +298,8 @@ class PolicySpec:
             the checkpoint's); like guidance_scale, it shares the training.
         staleness_limit: dual: evaluation-time ticks after which a stale generalist makes the robot
             hold (None: the checkpoint's latency_max, what training covered).
+        evaluate: false: train it only, as the generalist of dual policies, and skip its own
+            evaluations (an experiment that measures the dual policies alone saves their time).
         train: the training budget and settings: fields of the trainer's config
             (`SpecialistTrainConfig` / `GeneralistTrainConfig`: steps, batch_size, lr, preset,
             latency_max, overrides = {model config fields}, ...); dataset, out, generalist, cache,
@@ -318,6 +320,7 @@ class PolicySpec:
     guidance_scale: float | None = None
     timestep_spacing: str | None = None
     staleness_limit: int | None = None
+    evaluate: bool = True
     train: dict = field(default_factory=dict)
     pretrain: dict | None = None
 
@@ -346,6 +349,8 @@ class PolicySpec:
         if self.staleness_limit is not None and (self.kind != "dual" or not _is_int(self.staleness_limit)
                                                  or self.staleness_limit <= 0):
             _fail(w, "staleness_limit", "an integer > 0 ticks, for a dual policy", self.staleness_limit)
+        if not isinstance(self.evaluate, bool):
+            _fail(w, "evaluate", "true or false", self.evaluate)
         if not isinstance(self.train, dict):
             _fail(w, "train", "a table of training settings", self.train)
         bad = sorted(set(self.train) & set(RESERVED_TRAIN_KEYS))
@@ -433,6 +438,9 @@ class ExperimentConfig:
             if p.generalist is not None and not set(self.sizes_of(p)) <= set(self.sizes_of(by[p.generalist])):
                 _fail(w, "sizes", f"sizes its generalist {p.generalist!r} is trained at "
                       f"{self.sizes_of(by[p.generalist])}", self.sizes_of(p))
+            if not p.evaluate and not any(q.generalist == p.name for q in self.policies):
+                _fail(w, "evaluate", "true unless it is the generalist of a dual policy (else nothing uses it)",
+                      p.evaluate)
             if p.pretrain is not None and self.pretrain is None:
                 _fail(w, "pretrain", "absent without a [pretrain] section (the data it pretrains on)", p.pretrain)
         if self.eval.opposite:

@@ -172,6 +172,8 @@ class Plan:
                 trained[p.name, n] = self._add(Step("train_specialist", {"train": params}, deps,
                                                     title=f"train {p.kind} {p.name} @ {n}", units=train.steps), label)
         for p in cfg.policies:
+            if not p.evaluate:
+                continue  # trained only, for the dual policies it conditions
             for n in cfg.sizes_of(p):
                 for i, spec in enumerate(cfg.eval.instructions):
                     if i > 0 and (n != d.largest or p.ablates):
