@@ -276,15 +276,18 @@ def test_the_report_is_self_contained(tiny):
                     "Control rate and latency", "First episodes", "Configuration", "Machine and cost"):
         assert f"<h2>{heading}</h2>" in page
     assert "http://" not in page and "https://" not in page and "<script" not in page
-    assert page.count("data:image/png;base64,") >= 3 and page.count("data:image/gif;base64,") == 4
+    assert page.count("data:image/png;base64,") >= 3 and page.count('<video class="ep"') == 4
+    assert page.count("data:video/mp4;base64,") == 4
 
 
 def _claims_of(rates: dict[tuple[str, int], tuple[float, float, float]], bench_ratio: float = 5.0) -> dict:
     from robodual.experiment.results import claims
 
-    kinds = {"spec": "specialist", "gen": "generalist", "dual": "dual", "dual-noact": "dual"}
-    policies = [{"name": n, "kind": k, "ablates": "dual" if n == "dual-noact" else None, "label": n}
-                for n, k in kinds.items()]
+    kinds = {"spec": "specialist", "gen": "generalist", "dual": "dual", "dual-noact": "dual", "dual-g3": "dual",
+             "dual-nolat": "dual"}
+    overrides = {"dual-noact": {"use_generalist_actions": False}, "dual-nolat": {"use_latents": False}}
+    policies = [{"name": n, "kind": k, "ablates": "dual" if n.startswith("dual-") else None, "label": n,
+                 "train": {"overrides": overrides.get(n, {})}} for n, k in kinds.items()]
     success = [{"policy": p, "size": n, "task": "overall", "instructions": "train", "pc_success": pc,
                 "ci95": [lo, hi]} for (p, n), (pc, lo, hi) in rates.items()]
     res = {"sizes": sorted({n for _, n in rates}), "config": {"policies": policies}, "success": success,
@@ -309,6 +312,24 @@ def test_claim_verdicts_say_within_noise_when_intervals_overlap():
     c = _claims_of(worse)
     assert c["C1"]["verdict"] == "does not hold"     # specialist-only measurably better
     assert c["C4"]["verdict"] == "does not hold"     # an ablation measurably better than dual
+
+
+
+def test_c4_counts_only_the_ablations_of_a_conditioning_source():
+    """A guidance-scale variant is listed with the ablations but is no conditioning source; the
+    claim needs every source's drop positive and the discretized actions' the largest."""
+    base = {("spec", 30): (50, 40, 60), ("gen", 30): (20, 12, 30), ("dual", 30): (85, 76, 91),
+            ("dual-noact", 30): (50, 40, 60), ("dual-nolat", 30): (60, 50, 70), ("dual-g3", 30): (20, 12, 30)}
+    c4 = _claims_of(base)["C4"]
+    assert {r["policy"]: r["source"] for r in c4["ablations"]} == {
+        "dual-noact": "discretized actions", "dual-g3": None, "dual-nolat": "latents"}
+    assert c4["largest_drop"] == "dual-noact" and c4["actions_most"] is True  # not dual-g3's larger drop
+    assert c4["verdict"] == "holds"
+    c4 = _claims_of({**base, ("dual-noact", 30): (65, 55, 74), ("dual-nolat", 30): (40, 30, 50)})["C4"]
+    assert c4["largest_drop"] == "dual-nolat" and c4["actions_most"] is False and c4["verdict"] == "does not hold"
+    without = {k: v for k, v in base.items() if k[0] not in ("dual-noact", "dual-nolat")}
+    c4 = _claims_of(without)["C4"]
+    assert not c4["measured"] and [r["policy"] for r in c4["ablations"]] == ["dual-g3"]
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "experiments").glob("*.toml")),

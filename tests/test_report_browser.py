@@ -1,6 +1,6 @@
 """The experiment report as a person sees it: opened in a real headless Chromium (Debian's
-`chromium`), driven over the DevTools protocol: every section renders, every image decodes, the
-console stays free of errors, and a full-page screenshot is a non-blank PNG."""
+`chromium`), driven over the DevTools protocol: every section renders, every image and video
+decodes, the console stays free of errors, and a full-page screenshot is a non-blank PNG."""
 
 from __future__ import annotations
 
@@ -114,9 +114,18 @@ def test_the_report_renders_in_chromium(tmp_path_factory, browser):
         assert dt.evaluate("Promise.all([...document.images].map(i => i.decode().then(() => true, () => false)))"
                            ".then(ok => ok.every(Boolean))")
         images = dt.evaluate("[...document.images].map(i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])")
-        assert len(images) >= 7  # 3 plots + 4 episode GIFs
+        assert len(images) >= 3  # the plots
         bad = [i for i in images if not (i[1] and i[2] > 0 and i[3] > 0)]
         assert not bad, f"images that did not decode: {bad}"
+        # every episode video decodes its first frames (readyState HAVE_CURRENT_DATA) at its size
+        videos = dt.evaluate(
+            "Promise.all([...document.querySelectorAll('video')].map(v => new Promise(done => {"
+            " const r = () => done([v.title, v.readyState, v.videoWidth, v.videoHeight, v.error && v.error.code]);"
+            " if (v.readyState >= 2 || v.error) r(); else { v.addEventListener('loadeddata', r);"
+            " v.addEventListener('error', r); setTimeout(r, 20000); } })))")
+        assert len(videos) == 4, videos  # the largest size's policies x tasks
+        bad = [v for v in videos if not (v[1] >= 2 and v[2] > 0 and v[3] > 0 and v[4] is None)]
+        assert not bad, f"videos that did not decode: {bad}"
         headings = dt.evaluate("[...document.querySelectorAll('h2')].map(h => h.textContent)")
         assert headings == SECTIONS
         tables = dt.evaluate("[...document.querySelectorAll('section')].map(s => s.querySelectorAll('table').length)")

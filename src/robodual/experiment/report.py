@@ -1,5 +1,6 @@
 """`robodual experiment report DIR`: results.json and one self-contained report.html (figures as
-inline base64 PNG, episode videos as inline GIFs, no script, nothing fetched from a network).
+inline base64 PNG, episode videos as the evaluation's own H.264 MP4s inline, no script, nothing
+fetched from a network).
 
 Sections: the claims C1-C4, success per policy x task (Wilson 95% intervals), bar plots per task,
 data-efficiency curves, ablations, paraphrase robustness, control rate and tick latency
@@ -19,8 +20,6 @@ import numpy as np
 
 from ..atomic import atomic_write_json, atomic_write_text
 from .results import PAPER_SPEEDUP, cell, gather
-
-GIF_MAX_FRAMES = 80
 
 
 def _fig_png(fig) -> str:
@@ -116,18 +115,22 @@ def latency_plot(bench: dict) -> str | None:
     return _fig_png(fig)
 
 
-def episode_gif(path: Path) -> str | None:
-    """The episode video as a GIF (at most GIF_MAX_FRAMES frames, evenly spaced), base64."""
-    import imageio.v3 as iio
-
+def episode_video(path: Path) -> str | None:
+    """The episode's MP4 (what `robodual eval` recorded, H.264), base64, or None when it is missing
+    or not an MP4. Embedded as it is: a 300-step episode is ~60-160 KB, about 1/25 of a GIF of it,
+    and nothing is re-encoded."""
     try:
-        frames = iio.imread(path, plugin="pyav")
-    except (OSError, ValueError):
+        data = Path(path).read_bytes()
+    except OSError:
         return None
-    idx = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), GIF_MAX_FRAMES)).astype(int))
-    buf = io.BytesIO()
-    iio.imwrite(buf, frames[idx], extension=".gif", duration=100, loop=0)
-    return base64.b64encode(buf.getvalue()).decode()
+    if data[4:8] != b"ftyp":  # an ISO media file starts with its ftyp box
+        return None
+    return base64.b64encode(data).decode()
+
+
+def _video(b64: str, title: str) -> str:
+    return (f'<video class="ep" title="{html.escape(title)}" autoplay muted loop playsinline controls '
+            f'preload="auto" src="data:video/mp4;base64,{b64}"></video>')
 
 
 def _pc(c: dict | None) -> str:
@@ -162,8 +165,9 @@ def _claims_html(res: dict) -> str:
                     for p, v in c2["retention"].items())) if c2["measured"] else "needs two data sizes"
     d3 = (f"{c3['control_hz']:.1f} Hz vs {c3['generalist_only_hz']:.2f} Hz: {c3['ratio']:.1f}x "
           f"(paper: {PAPER_SPEEDUP}x)") if c3["measured"] else "bench disabled"
-    d4 = ("; ".join(f"{r['label']}: {r['drop']:+.1f} points" for r in c4["ablations"])
-          + f"; largest drop: {c4['largest_drop']}") if c4["measured"] else "needs ablation policies"
+    d4 = ("; ".join(f"without {r['source']}: {-r['drop']:+.1f} points" for r in c4["ablations"] if r["source"])
+          + f"; largest drop: {c4['largest_drop_source']}") if c4["measured"] else \
+        "needs dual ablations that switch a conditioning source off"
     for key, c, detail in (("C1", c1, d1), ("C2", c2, d2), ("C3", c3, d3), ("C4", c4, d4)):
         rows.append(f"<tr><td>{key}</td><td>{html.escape(c['claim'])}</td>{verdict(c)}<td>{html.escape(detail)}</td></tr>")
     return _table(["", "claim (paper section 4)", "here", "measured"], rows, "claims")
@@ -184,16 +188,19 @@ def _success_html(res: dict) -> str:
 
 def _ablation_html(res: dict) -> str:
     c4 = res["claims"]["C4"]
-    if not c4["measured"]:
+    if not c4["ablations"]:
         return '<p class="na">No ablation policies (policies with <code>ablates</code>) were evaluated.</p>'
     rows = []
     for r in c4["ablations"]:
         base = cell(res, r["ablates"], c4["size"])
-        rows.append(f"<tr><th>{html.escape(r['label'])}</th><td>{html.escape(r['ablates'])}</td>{_pc(base)}"
+        rows.append(f"<tr><th>{html.escape(r['label'])}</th><td>{html.escape(r['ablates'])}</td>"
+                    f"<td>{html.escape(r['source'] or '-')}</td>{_pc(base)}"
                     f"{_pc(cell(res, r['policy'], c4['size']))}<td>{-r['drop']:+.1f}</td>"
                     f"<td>{'yes' if r['separated'] else 'no'}</td></tr>")
-    return (f"<p>At {c4['size']} demonstrations per task.</p>"
-            + _table(["ablation", "of", "base", "ablated", "change (points)", "intervals separated"], rows))
+    return (f"<p>At {c4['size']} demonstrations per task. C4 counts the rows that switch a conditioning "
+            "source off.</p>"
+            + _table(["ablation", "of", "source off", "base", "ablated", "change (points)", "intervals separated"],
+                     rows))
 
 
 def _robustness_html(res: dict) -> str:
@@ -261,10 +268,10 @@ def _videos_html(res: dict, root: Path) -> str:
         cells = []
         for t in res["tasks"]:
             c = cell(res, p["name"], size, t, spec)
-            gif = episode_gif(root / c["video"]) if c and c["video"] else None
-            alt = f"{p['name']} {t}"
-            cells.append(f"<td>{_img(gif, alt, 'image/gif', 'ep')}</td>" if gif else '<td class="na">no video</td>')
-        if any("img" in x for x in cells):
+            video = episode_video(root / c["video"]) if c and c["video"] else None
+            title = f"{p['name']} {t}"
+            cells.append(f"<td>{_video(video, title)}</td>" if video else '<td class="na">no video</td>')
+        if any("<video" in x for x in cells):
             rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(cells)}</tr>")
     if not rows:
         return '<p class="na">No episode videos were recorded (eval.videos = 0).</p>'
@@ -289,7 +296,7 @@ CSS = """body{font-family:sans-serif;margin:2em auto;max-width:1200px;color:#222
 h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 table{border-collapse:collapse;margin:.6em 0;font-size:13px}th,td{border:1px solid #ddd;padding:4px 8px;text-align:left;vertical-align:top}
 thead th{background:#f3f3f3}.ci,.n{color:#777;font-size:11px}.na{color:#999}.yes{background:#e3f4e3}.no{background:#f8e1e1}td.yes,td.no{white-space:nowrap}
-img.plot{max-width:100%;display:block;margin:.6em 0}img.ep{width:192px;image-rendering:pixelated}
+img.plot{max-width:100%;display:block;margin:.6em 0}video.ep{width:256px}
 pre{background:#f7f7f7;padding:.8em;overflow:auto;font-size:12px;max-height:30em}"""
 
 

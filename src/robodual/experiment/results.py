@@ -5,7 +5,10 @@ four claims computed from it (section 4 of the RoboDual paper):
 - C2: with few demonstrations it keeps most of its success while specialist-only collapses
   (success at the smallest size as a fraction of success at the largest);
 - C3: it controls at least 3.8x faster than the generalist alone (`bench dual`'s ratio);
-- C4: each conditioning source matters, the discretized actions most (ablations' drops).
+- C4: each conditioning source matters, the discretized actions most: the drops of the dual
+  ablations that switch a source off (`use_generalist_actions`, `use_latents`, `use_proprio`,
+  `use_sensors` false in train.overrides). Other ablations (guidance scale, latency
+  augmentation, DDIM spacing, ...) are listed beside them but are not sources.
 
 Every number is read from eval_info.json / bench.json; a claim whose inputs were not measured
 says so (`"measured": false`) instead of guessing. "separated" is true when the two Wilson 95%
@@ -23,6 +26,16 @@ from pathlib import Path
 from .plan import read_done
 
 PAPER_SPEEDUP = 3.8
+#: Model-config switches that each remove one conditioning source of the specialist (C4).
+CONDITION_SWITCHES = {"use_generalist_actions": "discretized actions", "use_latents": "latents",
+                      "use_proprio": "proprio", "use_sensors": "sensors"}
+
+
+def conditioning_source(policy: dict) -> str | None:
+    """The conditioning source(s) an ablation policy switches off (its train.overrides), or None."""
+    overrides = (policy.get("train") or {}).get("overrides") or {}
+    off = [name for key, name in CONDITION_SWITCHES.items() if overrides.get(key) is False]
+    return ", ".join(off) if off else None
 
 
 def _load_json(p: Path) -> dict:
@@ -175,17 +188,24 @@ def claims(res: dict) -> dict:
         if p["ablates"]:
             a, base = cell(res, p["name"], big), cell(res, p["ablates"], big)
             if a and base:
+                source = conditioning_source(p) if p["kind"] == "dual" else None
                 rows.append({"policy": p["name"], "label": p["label"] or p["name"], "ablates": p["ablates"],
-                             "pc": a["pc_success"], "ci95": a["ci95"], "base_pc": base["pc_success"],
-                             "drop": round(base["pc_success"] - a["pc_success"], 2), "separated": _separated(a, base)})
+                             "source": source, "pc": a["pc_success"], "ci95": a["ci95"],
+                             "base_pc": base["pc_success"], "drop": round(base["pc_success"] - a["pc_success"], 2),
+                             "separated": _separated(a, base)})
+    sources = [r for r in rows if r["source"]]
     c4 = {"claim": "each conditioning source matters, the discretized actions most", "size": big,
-          "measured": bool(rows), "ablations": rows}
-    if rows:
-        top = max(rows, key=lambda r: r["drop"])
-        c4.update(largest_drop=top["policy"], every_drop_positive=all(r["drop"] > 0 for r in rows))
-        c4["holds"] = c4["every_drop_positive"]
-        c4["separated"] = all(r["separated"] for r in rows)
-        if any(r["separated"] and r["drop"] < 0 for r in rows):
+          "measured": bool(sources), "ablations": rows}
+    if sources:
+        top = max(sources, key=lambda r: r["drop"])
+        c4.update(largest_drop=top["policy"], largest_drop_source=top["source"],
+                  every_drop_positive=all(r["drop"] > 0 for r in sources))
+        # "the discretized actions most" is checkable only when they were ablated
+        ablated_actions = any("discretized actions" in r["source"] for r in sources)
+        c4["actions_most"] = top["source"] == "discretized actions" if ablated_actions else None
+        c4["holds"] = c4["every_drop_positive"] and c4["actions_most"] is not False
+        c4["separated"] = all(r["separated"] for r in sources)
+        if any(r["separated"] and r["drop"] < 0 for r in sources):
             c4["verdict"] = "does not hold"  # an ablation measurably better than the full policy
         else:
             c4["verdict"] = _verdict(c4["holds"], c4["separated"])
