@@ -269,6 +269,26 @@ def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):
     assert list((tmp_path / "submitit").iterdir())  # submitit's job files
 
 
+def test_the_report_of_another_config_over_a_shared_directory(tiny, tmp_path):
+    """`experiment report DIR --config FILE`: that config's plan over DIR's steps, its unrun steps
+    reported as missing (DIR is a copy here that links the tiny experiment's steps)."""
+    from robodual.cli.main import main
+
+    cfg_path, root, _ = tiny
+    raw = _raw()
+    raw["policy"].append({**raw["policy"][2], "name": "dual-g5", "ablates": "dual", "guidance_scale": 5.0,
+                          "sizes": [2]})
+    other = tmp_path / "shared"
+    other.mkdir()
+    (other / "steps").symlink_to(root / "steps")
+    assert main(["experiment", "report", str(other), "--config", str(_write(tmp_path, raw=raw))]) == 0
+    results = json.loads((other / "results.json").read_text())
+    assert "dual-g5" in [p["name"] for p in results["config"]["policies"]]
+    page = (other / "report.html").read_text()
+    assert "1 step(s) have not finished" in page and page.count('<video class="ep"') == 4
+    assert main(["experiment", "report", str(tmp_path / "none"), "--config", str(cfg_path)]) == 2
+
+
 def test_the_report_is_self_contained(tiny):
     _, root, _ = tiny
     page = write_report(root).read_text()

@@ -222,6 +222,14 @@ def cmd_experiment_run(a: argparse.Namespace) -> None:
 def cmd_experiment_report(a: argparse.Namespace) -> None:
     from ..experiment.report import write_report
 
+    if a.config:  # report that config's plan over the directory's steps (configs may share a directory)
+        from ..experiment import load_config
+        from ..experiment.plan import Plan
+
+        if not os.path.isdir(os.path.join(a.dir, "steps")):
+            raise FileNotFoundError(f"{a.dir} is not an experiment directory (no steps/): run robodual experiment "
+                                    "run first")
+        Plan(load_config(a.config)).write(a.dir)
     print(f"report written to {write_report(a.dir)}")
 
 
@@ -377,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     xr.set_defaults(fn=cmd_experiment_run)
     xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps")
     xrep.add_argument("dir", help="an experiment directory")
+    xrep.add_argument("--config", default=None,
+                      help="report this config's policies (default: the last config run in DIR); configs run "
+                           "into one DIR share their common steps")
     xrep.set_defaults(fn=cmd_experiment_report)
     return p
 
