@@ -22,7 +22,7 @@ the script reports, per task and scale:
 
 Usage:
     python benchmarks/diagnose_guidance.py --policy RUN --dataset HELDOUT [--scales 0,1,2,3]
-        [--max-frames-per-task 400] [--threads 1] [--out FILE.json]
+        [--max-frames-per-task 400] [--timestep-spacing leading] [--threads 1] [--out FILE.json]
 Prints JSON.
 """
 
@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--max-frames-per-task", type=int, default=400)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--timestep-spacing", default=None, choices=["trailing", "leading", "linspace"],
+                    help="sample with this DDIM spacing instead of the checkpoint's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
@@ -61,6 +63,8 @@ def main(argv: list[str] | None = None) -> dict:
         sys.exit(f"diagnose_guidance: needs a specialist-only or dual policy, got a {loaded.kind} one")
     dual = loaded.kind == "dual"
     policy = loaded.specialist if dual else loaded  # the specialist samples; a dual's generalist conditions it
+    if args.timestep_spacing:
+        policy.set_timestep_spacing(args.timestep_spacing)
     spec = policy.config.specialist
     image_keys = list(loaded.image_keys)
     scales = [float(s) for s in args.scales.split(",")]
