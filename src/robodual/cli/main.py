@@ -235,6 +235,7 @@ def cmd_experiment_report(a: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from ..evaluation.config import EvalConfig
+    from ..specialist.configuration import TIMESTEP_SPACINGS
     from ..training.config import GeneralistTrainConfig, SpecialistTrainConfig
 
     p = _Parser(prog="robodual", description=__doc__.splitlines()[0])
@@ -324,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="roll out a policy in simulation")
     add_config_args(e, EvalConfig, choices={"runtime": ["simulated", "sync"],
                                             "inference": ["auto", "ort", "fast", "eager"],
-                                            "timestep_spacing": ["trailing", "leading", "linspace"]})
+                                            "timestep_spacing": list(TIMESTEP_SPACINGS)})
     e.set_defaults(fn=cmd_eval)
 
     b = sub.add_parser("bench", help="measure speed")

@@ -116,9 +116,8 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
             # frame t = s - tau through the shifted window; with instruction augmentation, for a
             # phrasing of t's task drawn per sample (after the other draws).
             if tc.latency_pairing == "generalist":  # the ablation arm: t uniform, s = t + tau
-                s, tau = latency_pairs_generalist_first(sampler.draw(tc.batch_size, rng), sampler.episode_end,
-                                                        latency_max, rng)
-                t = s - tau
+                t = sampler.draw(tc.batch_size, rng)
+                s, tau = latency_pairs_generalist_first(t, sampler.episode_end, latency_max, rng)
             else:
                 s = sampler.draw(tc.batch_size, rng)  # this rank's shard
                 t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
