@@ -125,7 +125,8 @@ def test_count_flops_counts_matmuls_and_the_bench_reports_flops_and_peak():
     with pytest.raises(ValueError, match="inference must be one of"):
         bench_specialist("cpu", inference="compiled", **kw)
 
-@pytest.mark.parametrize("spacing,timesteps", [("trailing", [99, 79, 59, 39, 19]), ("leading", [80, 60, 40, 20, 0])])
+@pytest.mark.parametrize("spacing,timesteps", [("linspace", [99, 74, 50, 25, 0]), ("trailing", [99, 79, 59, 39, 19]),
+                                               ("leading", [80, 60, 40, 20, 0])])
 def test_ddim_steps_last_step_lands_on_final_alpha_as_diffusers(spacing, timesteps):
     """The last step's previous time step is negative (19 - 20 = -1, 0 - 20 = -20): both diffusers
     and DDIMSteps then use final_alpha_cumprod (1), so a clean-sample output is returned as is."""
@@ -137,8 +138,9 @@ def test_ddim_steps_last_step_lands_on_final_alpha_as_diffusers(spacing, timeste
     assert sa_prev.item() == 1.0 and dir_coef.item() == 0.0
     a_t = sched.alphas_cumprod[timesteps[-1]]
     assert torch.equal(sa, a_t ** 0.5) and torch.equal(sb, (1 - a_t) ** 0.5)
-    for i, t in enumerate(timesteps[:-1]):  # the other steps go to t - 20, the next entry
-        assert torch.equal(ddim.coefs[i][2], sched.alphas_cumprod[timesteps[i + 1]] ** 0.5), (i, t)
+    for i, t in enumerate(timesteps[:-1]):  # the other steps go to t - 20 (linspace: not the next entry)
+        assert torch.equal(ddim.coefs[i][2], sched.alphas_cumprod[t - 20] ** 0.5), (i, t)
+        assert (t - 20 == timesteps[i + 1]) == (spacing != "linspace")
     x0, x = torch.rand(2, 6, 3) * 2 - 1, torch.randn(2, 6, 3)
     ref = DDIMScheduler.from_config(sched.config)
     ref.set_timesteps(5)
@@ -184,7 +186,7 @@ def test_fast_denoiser_matches_model_denoise(kw, generalist, repeats):
             torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4 * ref.abs().max().item())
 
 
-@pytest.mark.parametrize("spacing", ["trailing", "leading"])
+@pytest.mark.parametrize("spacing", ["linspace", "trailing", "leading"])
 def test_fast_sampling_matches_reference_and_returns_a_normal_tensor(spacing):
     cfg = small_cfg(timestep_spacing=spacing)
     model = SpecialistModel(cfg).eval()

@@ -417,7 +417,7 @@ def test_dual_runtimes_stay_independent_across_parallel_envs(dual):
 
 
 def test_timestep_spacing_is_an_evaluation_time_override():
-    """--timestep-spacing leading re-builds the sampler's schedule ([80..0] instead of [99..19]),
+    """--timestep-spacing leading re-builds the sampler's schedule ([80..0] instead of [99, 74, .., 0]),
     changes the action, and is refused when it names no spacing."""
     import torch
 
@@ -425,7 +425,7 @@ def test_timestep_spacing_is_an_evaluation_time_override():
 
     policy = _tiny_text_policy()
     policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
-    assert policy.scheduler.timesteps.tolist() == [99, 79, 59, 39, 19]
+    assert policy.scheduler.timesteps.tolist() == [99, 74, 50, 25, 0]
     rng = np.random.default_rng(0)
     obs = {"observation.images.topview": rng.integers(0, 256, (16, 16, 3), dtype=np.uint8),
            "observation.state": np.zeros(4, np.float32)}

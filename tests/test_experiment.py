@@ -179,6 +179,10 @@ def test_the_tiny_experiment_runs_end_to_end(tiny):
     assert info["num_envs"] == 2 and info["inference"] == "auto"
     assert results["bench"]["tick_ms_per_tick"] and results["claims"]["C3"]["measured"]
     assert set(results["claims"]) == {"C1", "C2", "C3", "C4"} and results["claims"]["C4"]["ablations"]
+    # every ablation is paired with its base on the same episodes (tasks x seeds)
+    n_episodes = sum(r["n"] for r in results["success"] if r["task"] != "overall"
+                     and (r["policy"], r["size"], r["instructions"]) == ("dual", 2, "train"))
+    assert all(a["paired"]["n"] == n_episodes > 0 for a in results["claims"]["C4"]["ablations"])
     assert results["cpu_time_s"] > 0 and results["machine"]["torch"]
     videos = [r["video"] for r in rows if r["video"]]
     assert len(videos) == 4 and all((root / v).is_file() for v in videos)  # largest size, train set only
@@ -333,6 +337,28 @@ def test_claim_verdicts_say_within_noise_when_intervals_overlap():
     assert c["C1"]["verdict"] == "does not hold"     # specialist-only measurably better
     assert c["C4"]["verdict"] == "does not hold"     # an ablation measurably better than dual
 
+
+
+def test_paired_mcnemar_matches_episodes_by_task_and_seed():
+    """Two policies on the same 20 episodes: 7 only the first solved, 1 only the second, the rest
+    agree. The exact two-sided binomial p of 7 vs 1 is 0.0703; episodes the other policy did not
+    run are left out, and a policy without per-episode outcomes gets no test."""
+    from robodual.experiment.results import paired
+
+    seeds = range(100000, 100020)
+    a = [["t", s, i < 12] for i, s in enumerate(seeds)]                 # solves 0-11
+    b = [["t", s, 7 <= i < 12 or i == 19] for i, s in enumerate(seeds)]  # solves 7-11 and 19
+    b.append(["u", 5, True])                                              # an episode a never ran
+    res = {"instructions": ["train"], "episodes": [
+        {"policy": "a", "size": 30, "instructions": "train", "outcomes": a},
+        {"policy": "b", "size": 30, "instructions": "train", "outcomes": b}]}
+    t = paired(res, "a", "b", 30)
+    assert (t["n"], t["only_a"], t["only_b"]) == (20, 7, 1)
+    assert t["p_value"] == pytest.approx(0.0703, abs=1e-4)
+    assert paired(res, "b", "a", 30)["only_a"] == 1
+    assert paired(res, "a", "c", 30) is None and paired(res, "a", "b", 10) is None
+    same = {**res, "episodes": [res["episodes"][0], {**res["episodes"][0], "policy": "b"}]}
+    assert paired(same, "a", "b", 30)["p_value"] == 1.0  # no discordant episode
 
 
 def test_c4_counts_only_the_ablations_of_a_conditioning_source():

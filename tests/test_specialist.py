@@ -133,7 +133,7 @@ def test_sampling_with_guidance_scale_one_equals_conditional_only():
     assert g3.abs().max() <= 1.0 + 1e-6  # clip_sample keeps normalised actions in range
 
 
-@pytest.mark.parametrize("spacing", ["trailing", "leading"])
+@pytest.mark.parametrize("spacing", ["linspace", "trailing", "leading"])
 def test_scheduler_round_trip_and_exact_predictor(spacing):
     """With a perfect clean-sample predictor, 5 DDIM steps recover the sample from pure noise."""
     cfg = tiny_cfg(timestep_spacing=spacing)
@@ -458,18 +458,20 @@ def _timesteps(cfg: SpecialistConfig, steps: int = 5) -> list[int]:
     return sched.timesteps.tolist()
 
 
-def test_new_configs_sample_from_the_last_training_step():
+def test_new_configs_sample_from_the_last_training_step_down_to_zero():
     cfg = tiny_cfg()
-    assert cfg.timestep_spacing == "trailing" and paper().timestep_spacing == "trailing"
+    assert cfg.timestep_spacing == "linspace" and paper().timestep_spacing == "linspace"
     sched = make_scheduler(cfg)
-    assert sched.config.timestep_spacing == "trailing"
-    assert _timesteps(cfg) == [99, 79, 59, 39, 19]
+    assert sched.config.timestep_spacing == "linspace"
+    assert _timesteps(cfg) == [99, 74, 50, 25, 0]
     assert _timesteps(tiny_cfg(timestep_spacing="leading")) == [80, 60, 40, 20, 0]
-    assert _timesteps(tiny_cfg(timestep_spacing="linspace")) == [99, 74, 50, 25, 0]
-    # the round trip keeps the new spacing; only a dict without the field is an old checkpoint
-    assert SpecialistConfig.from_dict(cfg.to_dict()).timestep_spacing == "trailing"
+    assert _timesteps(tiny_cfg(timestep_spacing="trailing")) == [99, 79, 59, 39, 19]
+    # the round trip keeps the spacing; only a dict without the field is an old checkpoint
+    assert SpecialistConfig.from_dict(cfg.to_dict()).timestep_spacing == "linspace"
+    trailing = tiny_cfg(timestep_spacing="trailing")  # saved while trailing was the default
+    assert SpecialistConfig.from_dict(trailing.to_dict()).timestep_spacing == "trailing"
     # schedulers that take the option get it too
-    assert make_scheduler(tiny_cfg(noise_scheduler_type="DDPM")).config.timestep_spacing == "trailing"
+    assert make_scheduler(tiny_cfg(noise_scheduler_type="DDPM")).config.timestep_spacing == "linspace"
 
 
 def test_old_config_without_timestep_spacing_samples_as_before():

@@ -37,8 +37,8 @@ class EvalConfig:
             after the other). Every episode's scene and sampling noise come from its seed alone,
             so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
-        timestep_spacing: override which training steps DDIM sampling visits ("trailing", the
-            default of new checkpoints; "leading", diffusers' default; "linspace").
+        timestep_spacing: override which training steps DDIM sampling visits ("linspace", the
+            default of new checkpoints; "trailing"; "leading", diffusers' default).
         inference: how the specialist samples: "auto" (default: the ONNX graph on a CPU with
             onnxruntime, else the fast path), "ort", "fast" or "eager" (see
             `specialist.diffusion.sample`); eval_info.json records it.

@@ -294,7 +294,7 @@ class PolicySpec:
         sizes: data sizes to train it at (None: every size of [data]; each must be one of them).
         guidance_scale: evaluation-time classifier-free guidance scale (None: the checkpoint's);
             policies differing only in it share their training.
-        timestep_spacing: evaluation-time DDIM spacing, "trailing", "leading" or "linspace" (None:
+        timestep_spacing: evaluation-time DDIM spacing, "linspace", "trailing" or "leading" (None:
             the checkpoint's); like guidance_scale, it shares the training.
         staleness_limit: dual: evaluation-time ticks after which a stale generalist makes the robot
             hold (None: the checkpoint's latency_max, what training covered).

@@ -159,7 +159,12 @@ def _claims_html(res: dict) -> str:
     c1, c2, c3, c4 = cl["C1"], cl["C2"], cl["C3"], cl["C4"]
     d1 = (f"{c1['dual']} (dual) {c1['dual_pc']:.1f}% vs {c1['specialist']} (specialist-only) "
           f"{c1['specialist_pc']:.1f}%, {c1['generalist']} (generalist-only) {c1['generalist_pc']:.1f}% at {c1['size']} demos/task; intervals "
-          f"{'separated' if c1['separated'] else 'overlap'}") if c1["measured"] else "needs dual, specialist and generalist policies"
+          f"{'separated' if c1['separated'] else 'overlap'}"
+          + "".join(f"; paired against {who}: {t['only_a']} / {t['only_b']} episodes only one solved, "
+                    f"McNemar p = {t['p_value']:.3g}"
+                    for who, t in (("specialist-only", c1.get("paired_specialist")),
+                                   ("generalist-only", c1.get("paired_generalist"))) if t)
+          ) if c1["measured"] else "needs dual, specialist and generalist policies"
     d2 = ("; ".join(f"{p}: {v['small_pc']:.1f}% at {c2['small']} vs {v['large_pc']:.1f}% at {c2['large']}"
                     + (f" (kept {100 * v['retained']:.0f}%)" if v["retained"] is not None else "")
                     for p, v in c2["retention"].items())) if c2["measured"] else "needs two data sizes"
@@ -196,11 +201,18 @@ def _ablation_html(res: dict) -> str:
         rows.append(f"<tr><th>{html.escape(r['label'])}</th><td>{html.escape(r['ablates'])}</td>"
                     f"<td>{html.escape(r['source'] or '-')}</td>{_pc(base)}"
                     f"{_pc(cell(res, r['policy'], c4['size']))}<td>{-r['drop']:+.1f}</td>"
-                    f"<td>{'yes' if r['separated'] else 'no'}</td></tr>")
+                    f"<td>{'yes' if r['separated'] else 'no'}</td><td>{_paired_cell(r.get('paired'))}</td></tr>")
     return (f"<p>At {c4['size']} demonstrations per task. C4 counts the rows that switch a conditioning "
-            "source off.</p>"
-            + _table(["ablation", "of", "source off", "base", "ablated", "change (points)", "intervals separated"],
-                     rows))
+            "source off. Paired: on the episodes both ran (same task and seed), how many only the ablation "
+            "solved / only its base solved, and the exact McNemar p-value.</p>"
+            + _table(["ablation", "of", "source off", "base", "ablated", "change (points)", "intervals separated",
+                      "paired"], rows))
+
+
+def _paired_cell(t: dict | None) -> str:
+    if not t:
+        return "-"
+    return f"{t['only_a']} / {t['only_b']}, p = {t['p_value']:.3g}"
 
 
 def _robustness_html(res: dict) -> str:

@@ -12,7 +12,11 @@ four claims computed from it (section 4 of the RoboDual paper):
 
 Every number is read from eval_info.json / bench.json; a claim whose inputs were not measured
 says so (`"measured": false`) instead of guessing. "separated" is true when the two Wilson 95%
-intervals do not overlap.
+intervals do not overlap. Where two policies ran the same episodes (the same tasks and seeds, as
+every evaluation of one experiment does), `paired` adds the exact McNemar test on them: the
+episodes only one of the two solved, and the two-sided binomial p-value of that split, far more
+sensitive than overlapping intervals when most episodes agree. It is shown beside the verdicts,
+which stay on the intervals.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ def gather(root: Path) -> dict:
     steps_root = root / "steps"
     kinds = {p["name"]: p["kind"] for p in config["policies"]}
     ablates = {p["name"]: p["ablates"] for p in config["policies"]}
-    success, opposite, steps, bench, missing = [], [], [], None, []
+    success, opposite, steps, bench, missing, episodes = [], [], [], None, [], []
     for s in plan["steps"]:
         done = read_done(steps_root / s["dir"])
         if done is None:
@@ -63,7 +67,11 @@ def gather(root: Path) -> dict:
         if s["kind"] == "eval":
             info_path = steps_root / done["outputs"]["eval_info"]
             info = _load_json(info_path)
+            outcomes = [[e["task"], int(e["seed"]), bool(e["success"])] for e in info.get("per_episode", [])]
             for label in s["labels"]:
+                if outcomes:
+                    episodes.append({"policy": label["policy"], "size": label["size"],
+                                     "instructions": label["instructions"], "outcomes": outcomes})
                 rows = [("overall", info["overall"], None)] + [
                     (t, v, (v.get("video_paths") or [None])[0]) for t, v in info["per_task"].items()]
                 for task, v, video in rows:
@@ -99,6 +107,7 @@ def gather(root: Path) -> dict:
         "wall_time_s": round(sum(s["elapsed_s"] for s in steps), 1),
         "sizes": config["data"]["sizes"], "tasks": _task_order(success),
         "instructions": config["eval"]["instructions"], "success": success, "opposite": opposite, "bench": bench,
+        "episodes": episodes,
     }
     res["claims"] = claims(res)
     return res
@@ -115,6 +124,33 @@ def cell(res: dict, policy: str, size: int, task: str = "overall", instructions:
         if (r["policy"], r["size"], r["task"], r["instructions"]) == (policy, size, task, instructions):
             return r
     return None
+
+
+def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None) -> dict | None:
+    """The exact McNemar test of policy `a` against `b` on the episodes both ran (matched by task
+    and seed; at `size`, the primary instruction set by default), or None where either has no
+    per-episode outcomes or they share no episode. `only_a` / `only_b`: the shared episodes only
+    that policy solved; `p_value`: two-sided exact binomial test of that split at 1/2."""
+    from scipy.stats import binomtest
+
+    instructions = instructions or res["instructions"][0]
+
+    def outcomes(policy):
+        for e in res.get("episodes", []):
+            if (e["policy"], e["size"], e["instructions"]) == (policy, size, instructions):
+                return {(t, seed): ok for t, seed, ok in e["outcomes"]}
+        return None
+
+    oa, ob = outcomes(a), outcomes(b)
+    if not oa or not ob:
+        return None
+    shared = sorted(set(oa) & set(ob))
+    if not shared:
+        return None
+    only_a = sum(oa[k] and not ob[k] for k in shared)
+    only_b = sum(ob[k] and not oa[k] for k in shared)
+    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    return {"n": len(shared), "only_a": only_a, "only_b": only_b, "p_value": round(float(p), 4)}
 
 
 def _separated(a: dict, b: dict) -> bool:
@@ -149,7 +185,9 @@ def claims(res: dict) -> dict:
         c1.update(dual=dual["policy"], dual_pc=dual["pc_success"], specialist=spec["policy"],
                   specialist_pc=spec["pc_success"], generalist=gen["policy"], generalist_pc=gen["pc_success"],
                   holds=dual["pc_success"] > max(spec["pc_success"], gen["pc_success"]),
-                  separated=_separated(dual, spec) and _separated(dual, gen))
+                  separated=_separated(dual, spec) and _separated(dual, gen),
+                  paired_specialist=paired(res, dual["policy"], spec["policy"], big),
+                  paired_generalist=paired(res, dual["policy"], gen["policy"], big))
         worse = [o for o in (spec, gen) if o["pc_success"] >= dual["pc_success"] and _separated(dual, o)]
         c1["verdict"] = "does not hold" if worse else _verdict(c1["holds"], c1["separated"])
     out["C1"] = c1
@@ -192,7 +230,7 @@ def claims(res: dict) -> dict:
                 rows.append({"policy": p["name"], "label": p["label"] or p["name"], "ablates": p["ablates"],
                              "source": source, "pc": a["pc_success"], "ci95": a["ci95"],
                              "base_pc": base["pc_success"], "drop": round(base["pc_success"] - a["pc_success"], 2),
-                             "separated": _separated(a, base)})
+                             "separated": _separated(a, base), "paired": paired(res, p["name"], p["ablates"], big)})
     sources = [r for r in rows if r["source"]]
     c4 = {"claim": "each conditioning source matters, the discretized actions most", "size": big,
           "measured": bool(sources), "ablations": rows}

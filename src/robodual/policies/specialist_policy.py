@@ -216,8 +216,8 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
 
     def set_timestep_spacing(self, spacing: str) -> None:
         """Which of the training steps sampling visits (`SpecialistConfig.timestep_spacing`):
-        "trailing" (default, starts at the last training step), "leading" (diffusers' DDIM
-        default) or "linspace". A deploy-time choice: training draws every step either way."""
+        "linspace" (default: from the last training step down to 0), "trailing" (from the last
+        training step, in steps of T // steps) or "leading" (diffusers' DDIM default). A deploy-time choice: training draws every step either way."""
         from ..specialist.configuration import TIMESTEP_SPACINGS
 
         if spacing not in TIMESTEP_SPACINGS:

@@ -205,14 +205,22 @@ class SpecialistConfig:
         num_train_timesteps: diffusion steps T in training. Paper: 100 (appendix A, section 3.3).
         num_inference_steps: denoising steps at inference. Paper: 5 (appendix A).
         timestep_spacing: how the inference steps are picked among the training steps, one of
-            TIMESTEP_SPACINGS, passed to schedulers that take it. Not in the paper: "trailing",
-            i.e. [99, 79, 59, 39, 19] for 5 of 100 steps, so the first step starts at the last
-            training step, where the input is (almost) pure noise as sampling's is; diffusers'
-            DDIM default "leading" gives [80, 60, 40, 20, 0], whose first step labels pure noise
-            t = 80 although a training input at t = 80 still carries sqrt(abar) ~ 0.29 of signal,
-            and never uses t = 99. A config saved without this field (`from_dict`) loads with the
-            scheduler's own default, "leading" for DDIM, which its checkpoint was trained and
-            evaluated with.
+            TIMESTEP_SPACINGS, passed to schedulers that take it. Not in the paper: "linspace",
+            i.e. [99, 74, 50, 25, 0] for 5 of 100 steps: the first step starts at the last
+            training step, where the input is (almost) pure noise as sampling's is, and the last
+            one ends at t = 0. diffusers' DDIM default "leading" gives [80, 60, 40, 20, 0], whose
+            first step labels pure noise t = 80 although a training input at t = 80 still
+            carries sqrt(abar) ~ 0.29 of signal, and never uses t = 99; "trailing" gives [99, 79,
+            59, 39, 19]. Measured on the quickstart tasks (README, "Guidance and train-deploy
+            parity"; the same checkpoints, 80 unseen episodes each): linspace is never worse than
+            trailing and, at the paper's guidance 3, better (dual 82.5% against 63.8%, exact
+            McNemar p = 0.001); leading helps guidance 3 too but costs the dual policy at
+            guidance 1. DDIM steps from t to t - T // steps whatever the spacing (diffusers' rule,
+            which the fast paths reproduce bit for bit), so with linspace the sample after t = 99
+            has t = 79's noise level and is labelled 74 by the next step. A config saved without
+            this field (`from_dict`) loads with the scheduler's own default, "leading" for DDIM,
+            which its checkpoint was trained and evaluated with; one saved with "trailing" (the
+            default before "linspace") keeps it.
         beta_schedule: noise schedule, one of BETA_SCHEDULES. Not stated in the paper:
             "squaredcos_cap_v2" (as Diffusion Policy).
         prediction_type: what the denoiser predicts: "sample" (the paper's choice, appendix A),
@@ -268,7 +276,7 @@ class SpecialistConfig:
     noise_scheduler_type: str = "DDIM"
     num_train_timesteps: int = 100
     num_inference_steps: int = 5
-    timestep_spacing: str = "trailing"
+    timestep_spacing: str = "linspace"
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"
     clip_sample: bool = True
@@ -352,7 +360,7 @@ class SpecialistConfig:
         `noise_scheduler_type` existed loads as DDIM; one without `uncond_prob` gets the current
         drop scheme), except `timestep_spacing`: a config saved without it loads with the
         spacing its checkpoint was sampled with, the scheduler's own default ("leading" for
-        DDIM), not the new default "trailing". Unknown fields are an error naming them."""
+        DDIM), not the current default "linspace". Unknown fields are an error naming them."""
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:

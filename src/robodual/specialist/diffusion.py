@@ -38,8 +38,9 @@ def make_scheduler(cfg: SpecialistConfig) -> SchedulerMixin:
     """The diffusers scheduler `cfg.noise_scheduler_type` names, built from the config's diffusion
     fields; options the scheduler class does not take (e.g. DPM-Solver's missing clip_sample)
     are left out. DDIM is exactly the paper's: 100 steps, squared cosine, no thresholding; its 5
-    inference steps are [99, 79, 59, 39, 19] with the default `timestep_spacing` "trailing"
-    ([80, 60, 40, 20, 0] with "leading", which configs saved before the field existed load as)."""
+    inference steps are [99, 74, 50, 25, 0] with the default `timestep_spacing` "linspace"
+    ([99, 79, 59, 39, 19] with "trailing"; [80, 60, 40, 20, 0] with "leading", which configs
+    saved before the field existed load as)."""
     cls = scheduler_class(cfg.noise_scheduler_type)
     options = dict(
         num_train_timesteps=cfg.num_train_timesteps,
