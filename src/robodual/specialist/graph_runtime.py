@@ -20,7 +20,8 @@ input signature on the model object:
 
 The graph computes the same function as the module code up to float rounding (graph passes
 reorder sums): tests/test_graph_runtime.py bounds the difference at 1e-4 normalised units, the
-tolerance `robodual export` checks.
+tolerance `robodual export` checks, unguided, and at 5e-4 at guidance 3, which extrapolates each
+step's rounding (on a randomized model; `robodual bench specialist` measured ~2e-6 on the presets).
 """
 
 from __future__ import annotations
