@@ -214,7 +214,7 @@ class SpecialistConfig:
             59, 39, 19]. Measured on the quickstart tasks (README, "Guidance and train-deploy
             parity"; the same checkpoints, 80 unseen episodes each): linspace is never worse than
             trailing and, at the paper's guidance 3, better (dual 82.5% against 63.8%, exact
-            McNemar p = 0.001); leading helps guidance 3 too but costs the dual policy at
+            McNemar p = 0.0015); leading helps guidance 3 too but costs the dual policy at
             guidance 1. DDIM steps from t to t - T // steps whatever the spacing (diffusers' rule,
             which the fast paths reproduce bit for bit), so with linspace the sample after t = 99
             has t = 79's noise level and is labelled 74 by the next step. A config saved without
