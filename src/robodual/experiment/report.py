@@ -160,8 +160,8 @@ def _claims_html(res: dict) -> str:
     d1 = (f"{c1['dual']} (dual) {c1['dual_pc']:.1f}% vs {c1['specialist']} (specialist-only) "
           f"{c1['specialist_pc']:.1f}%, {c1['generalist']} (generalist-only) {c1['generalist_pc']:.1f}% at {c1['size']} demos/task; intervals "
           f"{'separated' if c1['separated'] else 'overlap'}"
-          + "".join(f"; paired against {who}: {t['only_a']} / {t['only_b']} episodes only one solved, "
-                    f"McNemar p = {t['p_value']:.3g}"
+          + "".join(f"; paired against {who}: {t['only_a']} episodes only the dual policy solved, "
+                    f"{t['only_b']} only {who}, McNemar p = {t['p_value']:.2g}"
                     for who, t in (("specialist-only", c1.get("paired_specialist")),
                                    ("generalist-only", c1.get("paired_generalist"))) if t)
           ) if c1["measured"] else "needs dual, specialist and generalist policies"
@@ -170,7 +170,7 @@ def _claims_html(res: dict) -> str:
                     for p, v in c2["retention"].items())) if c2["measured"] else "needs two data sizes"
     d3 = (f"{c3['control_hz']:.1f} Hz vs {c3['generalist_only_hz']:.2f} Hz: {c3['ratio']:.1f}x "
           f"(paper: {PAPER_SPEEDUP}x)") if c3["measured"] else "bench disabled"
-    d4 = ("; ".join(f"without {r['source']}: {-r['drop']:+.1f} points" for r in c4["ablations"] if r["source"])
+    d4 = ("; ".join(f"without {r['source']}: {0.0 - r['drop']:+.1f} points" for r in c4["ablations"] if r["source"])
           + f"; largest drop: {c4['largest_drop_source']}") if c4["measured"] else \
         "needs dual ablations that switch a conditioning source off"
     for key, c, detail in (("C1", c1, d1), ("C2", c2, d2), ("C3", c3, d3), ("C4", c4, d4)):
@@ -200,7 +200,7 @@ def _ablation_html(res: dict) -> str:
         base = cell(res, r["ablates"], c4["size"])
         rows.append(f"<tr><th>{html.escape(r['label'])}</th><td>{html.escape(r['ablates'])}</td>"
                     f"<td>{html.escape(r['source'] or '-')}</td>{_pc(base)}"
-                    f"{_pc(cell(res, r['policy'], c4['size']))}<td>{-r['drop']:+.1f}</td>"
+                    f"{_pc(cell(res, r['policy'], c4['size']))}<td>{0.0 - r['drop']:+.1f}</td>"
                     f"<td>{'yes' if r['separated'] else 'no'}</td><td>{_paired_cell(r.get('paired'))}</td></tr>")
     return (f"<p>At {c4['size']} demonstrations per task. C4 counts the rows that switch a conditioning "
             "source off. Paired: on the episodes both ran (same task and seed), how many only the ablation "
@@ -212,7 +212,7 @@ def _ablation_html(res: dict) -> str:
 def _paired_cell(t: dict | None) -> str:
     if not t:
         return "-"
-    return f"{t['only_a']} / {t['only_b']}, p = {t['p_value']:.3g}"
+    return f"{t['only_a']} / {t['only_b']}, p = {t['p_value']:.2g}"
 
 
 def _robustness_html(res: dict) -> str:

@@ -150,7 +150,7 @@ def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None
     only_a = sum(oa[k] and not ob[k] for k in shared)
     only_b = sum(ob[k] and not oa[k] for k in shared)
     p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
-    return {"n": len(shared), "only_a": only_a, "only_b": only_b, "p_value": round(float(p), 4)}
+    return {"n": len(shared), "only_a": only_a, "only_b": only_b, "p_value": float(f"{p:.3g}")}
 
 
 def _separated(a: dict, b: dict) -> bool:
