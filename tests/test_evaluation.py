@@ -206,6 +206,8 @@ def test_opposite_task_rate_and_motion_gap_run_on_a_tiny_policy():
     assert [e["instruction"] for e in r["per_episode"]] == paraphrases_for("drawer-open")[:2]
     assert r["overall"]["n"] == 2 and len(r["overall"]["ci95"]) == 2
     json.dumps(r)
+    with pytest.raises(ValueError, match="num_envs"):
+        opposite_task_rate(policy, tasks=["drawer-close"], episodes=2, max_steps=3, num_envs=0)
 
     g = instruction_motion_gap(policy, task="drawer-open", seeds=[100_000], steps=2)
     assert g["instructions"] == ["open the drawer", "close the drawer"] and g["n_observations"] == 2
@@ -444,3 +446,20 @@ def test_timestep_spacing_is_an_evaluation_time_override():
         policy.set_timestep_spacing("first")
     with pytest.raises(ValueError, match="timestep_spacing must be 'leading' or 'trailing' or 'linspace'"):
         EvalConfig(policy="p", tasks="t", out="o", timestep_spacing="first")
+
+
+def test_opposite_task_rate_batched_equals_serial():
+    """The opposite-task runs batch the policy across environments like `evaluate`, with the same
+    episodes as one environment at a time (3 episodes on 2 envs: one env takes a second episode)."""
+    from robodual.evaluation.robustness import opposite_task_rate
+
+    policy = _tiny_text_policy()
+    kw = dict(tasks=["drawer-close", "door-open"], episodes=3, max_steps=4)
+    serial = opposite_task_rate(policy, **kw)
+    batched = opposite_task_rate(policy, num_envs=2, **kw)
+    assert (serial["num_envs"], batched["num_envs"]) == (1, 2)
+    assert list(batched["per_scene"]) == ["drawer-close", "door-open"]
+    key = lambda r: [(e["task"], e["seed"], e["instruction"], e["success"], e["steps"]) for e in r["per_episode"]]
+    assert key(batched) == key(serial)
+    for a, b in zip(serial["per_episode"], batched["per_episode"]):
+        assert b["sum_reward"] == pytest.approx(a["sum_reward"], abs=1e-6)

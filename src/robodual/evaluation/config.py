@@ -182,7 +182,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         spec = cfg.instructions if cfg.instructions in INSTRUCTION_SETS else texts
         info["opposite"] = opposite_task_rate(
             policy, env_name=cfg.env, tasks=scenes, episodes=cfg.episodes, seeds=seeds, instructions=spec,
-            max_steps=cfg.max_steps, progress=True,
+            max_steps=cfg.max_steps, num_envs=cfg.num_envs, progress=True,
         )
         write_eval_info(cfg.out, info)
     return info

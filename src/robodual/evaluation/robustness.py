@@ -27,12 +27,13 @@ from ..envs import make_env
 from .rollout import (
     EpisodeResult,
     check_compatible,
+    episode_result,
     instruction_set,
     parse_seeds,
     policy_cameras,
-    run_episode,
     success_stats,
 )
+from .vector import Controllers, Episode, run_episodes
 
 __all__ = ["SHARED_SCENE_PAIRS", "instruction_motion_gap", "opposite_task", "opposite_task_rate"]
 
@@ -73,6 +74,7 @@ def opposite_task_rate(
     instructions: str | dict[str, list[str]] = "heldout",
     image_size: int | None = None,
     max_steps: int | None = None,
+    num_envs: int = 1,
     progress: bool = False,
 ) -> dict:
     """Run each scene task of `tasks` (default: every task of a shared-scene pair; tasks without an
@@ -81,6 +83,8 @@ def opposite_task_rate(
 
     `instructions`: "heldout" (the opposite task's held-out paraphrases), "train", "phrasings", or
     a dict {task: [instruction, ...]} (a task it does not name: its training instruction).
+    `num_envs` environments per scene run at once, the policy batched across them, as in
+    `rollout.evaluate` (1: one after the other, the same results).
 
     Returns {"instructions", "episodes", "per_scene": {scene task: {"instructed_task", "n",
     "opposite", "pc_opposite", "ci95", "per_instruction": {instruction: {"n", "opposite",
@@ -92,33 +96,42 @@ def opposite_task_rate(
     seeds = seeds if seeds is not None else parse_seeds(None, episodes)
     if len(seeds) < episodes:
         raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     cams = policy_cameras(policy)
     size = image_size or policy.image_size
+    n = min(num_envs, episodes)
     results: list[EpisodeResult] = []
     per_scene: dict[str, dict] = {}
     bar = tqdm(total=episodes * len(scenes), desc="opposite", disable=not progress, dynamic_ncols=True)
-    for scene in scenes:
-        told = opposite_task(env_name, scene)
-        texts = _texts(instructions, env_name, told)
-        env = make_env(env_name, scene, seed=seeds[0], cameras=cams, image_size=size)
-        try:
-            check_compatible(policy, env)
-            limit = max_steps or env.max_episode_steps
-            rs = []
-            for i in range(episodes):
-                res, _ = run_episode(env, policy, seeds[i], texts[i % len(texts)], limit, record=False)
-                rs.append(res)
-                bar.update(1)
-        finally:
-            env.close()
-        results += rs
-        per_scene[scene] = {"instructed_task": told, **_opposite_stats(rs), "per_instruction": {
-            text: _opposite_stats([r for r in rs if r.instruction == text]) for text in dict.fromkeys(texts)
-            if any(r.instruction == text for r in rs)}}
-    bar.close()
+    ctl = Controllers(policy, n)
+    try:
+        for scene in scenes:
+            told = opposite_task(env_name, scene)
+            texts = _texts(instructions, env_name, told)
+            envs = []
+            try:
+                for _ in range(n):
+                    envs.append(make_env(env_name, scene, seed=seeds[0], cameras=cams, image_size=size))
+                check_compatible(policy, envs[0])
+                limit = max_steps or envs[0].max_episode_steps
+                todo = [Episode(i, seeds[i], texts[i % len(texts)], record=False) for i in range(episodes)]
+                rs = [episode_result(scene, o) for o in
+                      run_episodes(envs, ctl, todo, limit, on_done=lambda o: bar.update(1))]
+            finally:
+                for e in envs:
+                    e.close()
+            results += rs
+            per_scene[scene] = {"instructed_task": told, **_opposite_stats(rs), "per_instruction": {
+                text: _opposite_stats([r for r in rs if r.instruction == text]) for text in dict.fromkeys(texts)
+                if any(r.instruction == text for r in rs)}}
+    finally:
+        ctl.close()
+        bar.close()
     return {
         "instructions": instructions if isinstance(instructions, str) else "file",
         "episodes": int(episodes),
+        "num_envs": int(num_envs),
         "per_scene": per_scene,
         "overall": _opposite_stats(results),
         "per_episode": [r.__dict__ for r in results],

@@ -133,20 +133,8 @@ def check_compatible(policy, env) -> None:
         raise ValueError(f"policy proprio_dim is {policy.proprio_dim} but {env.task} has proprio_dim {env.proprio_dim}")
 
 
-def run_episode(env, policy, seed: int, instruction: str, max_steps: int, record: bool) -> tuple[EpisodeResult, list]:
-    """One episode on `env` (`evaluation.vector.run_episodes` with one environment); frames: the
-    policy's first camera, when `record`."""
-    key = policy.image_keys[0] if policy.image_keys else None
-    ctl = Controllers(policy, 1)
-    try:
-        (out,) = run_episodes([env], ctl, [Episode(0, seed, instruction, record and key is not None)], max_steps,
-                              frame=lambda e, obs: obs[key])
-    finally:
-        ctl.close()
-    return _result(env.task, out), out.frames
-
-
-def _result(task: str, out) -> EpisodeResult:
+def episode_result(task: str, out) -> EpisodeResult:
+    """The `EpisodeResult` of task `task` for an `evaluation.vector.EpisodeOutcome`."""
     ep = out.episode
     return EpisodeResult(task, ep.seed, out.success, out.steps, out.sum_reward, ep.instruction,
                          held_ticks=out.held_ticks)
@@ -238,7 +226,7 @@ def evaluate(
                     bar.set_postfix(task=task, success=f"{k}/{len(results) + len(done)}")
 
                 for o in run_episodes(envs, ctl, todo, limit, frame=frame, on_done=finished):
-                    res = _result(task, o)
+                    res = episode_result(task, o)
                     res.video = paths.get(o.episode.index)
                     results.append(res)
             finally:
