@@ -4,6 +4,7 @@ the executors (in-process, local processes, submitit's local backend) and the re
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -302,6 +303,10 @@ def test_the_report_is_self_contained(tiny):
     assert "http://" not in page and "https://" not in page and "<script" not in page
     assert page.count("data:image/png;base64,") >= 3 and page.count('<video class="ep"') == 4
     assert page.count("data:video/mp4;base64,") == 4
+    # paraphrase robustness pairs each policy's training-instruction episodes with its held-out ones
+    robust = page[page.index("<h2>Paraphrase robustness</h2>"):page.index("<h2>Control rate")]
+    assert "<th>train / heldout</th>" in robust
+    assert re.search(r"<tr><th>specialist</th>.*?<td>\d+ / \d+, p = [0-9.e-]+</td></tr>", robust)
 
 
 def _claims_of(rates: dict[tuple[str, int], tuple[float, float, float]], bench_ratio: float = 5.0) -> dict:
@@ -359,6 +364,14 @@ def test_paired_mcnemar_matches_episodes_by_task_and_seed():
     assert paired(res, "a", "c", 30) is None and paired(res, "a", "b", 10) is None
     same = {**res, "episodes": [res["episodes"][0], {**res["episodes"][0], "policy": "b"}]}
     assert paired(same, "a", "b", 30)["p_value"] == 1.0  # no discordant episode
+    # one policy, two instruction sets (training instructions against held-out paraphrases)
+    both = {"instructions": ["train", "heldout"], "episodes": [
+        {"policy": "a", "size": 30, "instructions": "train", "outcomes": a},
+        {"policy": "a", "size": 30, "instructions": "heldout", "outcomes": b}]}
+    t = paired(both, "a", "a", 30, "train", "heldout")
+    assert (t["n"], t["only_a"], t["only_b"]) == (20, 7, 1)
+    assert paired(both, "a", "a", 30)["only_a"] == 0  # without instructions_b: train against itself
+    assert paired(both, "a", "a", 30, "train", "phrasings") is None
 
 
 def test_c4_counts_only_the_ablations_of_a_conditioning_source():

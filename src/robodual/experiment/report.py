@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_json, atomic_write_text
-from .results import PAPER_SPEEDUP, cell, gather
+from .results import PAPER_SPEEDUP, cell, gather, paired
 
 
 def _fig_png(fig) -> str:
@@ -223,9 +223,13 @@ def _robustness_html(res: dict) -> str:
     for p in res["config"]["policies"]:
         cells = [cell(res, p["name"], size, "overall", s) for s in sets]
         if any(c is not None for c in cells):
-            rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(_pc(c) for c in cells)}</tr>")
-    out = (f"<p>Overall success at {size} demonstrations per task, per instruction set.</p>"
-           + _table(["policy"] + sets, rows))
+            gaps = [_paired_cell(paired(res, p["name"], p["name"], size, sets[0], s)) for s in sets[1:]]
+            rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(_pc(c) for c in cells)}"
+                        + "".join(f"<td>{g}</td>" for g in gaps) + "</tr>")
+    out = (f"<p>Overall success at {size} demonstrations per task, per instruction set. A column "
+           f"\"{html.escape(sets[0])} / other\" counts the episodes (same task and seed) that only "
+           f"{html.escape(sets[0])} solved / only the other set, with the exact McNemar p-value.</p>"
+           + _table(["policy"] + sets + [f"{sets[0]} / {s}" for s in sets[1:]], rows))
     return out + _opposite_html(res)
 
 

@@ -126,22 +126,26 @@ def cell(res: dict, policy: str, size: int, task: str = "overall", instructions:
     return None
 
 
-def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None) -> dict | None:
+def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None,
+           instructions_b: str | None = None) -> dict | None:
     """The exact McNemar test of policy `a` against `b` on the episodes both ran (matched by task
     and seed; at `size`, the primary instruction set by default), or None where either has no
-    per-episode outcomes or they share no episode. `only_a` / `only_b`: the shared episodes only
-    that policy solved; `p_value`: two-sided exact binomial test of that split at 1/2."""
+    per-episode outcomes or they share no episode. `instructions_b`: `b`'s instruction set where
+    it differs from `a`'s (one policy, training instructions against held-out paraphrases: the
+    same scenes and noise, other words). `only_a` / `only_b`: the shared episodes only that side
+    solved; `p_value`: two-sided exact binomial test of that split at 1/2."""
     from scipy.stats import binomtest
 
     instructions = instructions or res["instructions"][0]
+    instructions_b = instructions_b or instructions
 
-    def outcomes(policy):
+    def outcomes(policy, which):
         for e in res.get("episodes", []):
-            if (e["policy"], e["size"], e["instructions"]) == (policy, size, instructions):
+            if (e["policy"], e["size"], e["instructions"]) == (policy, size, which):
                 return {(t, seed): ok for t, seed, ok in e["outcomes"]}
         return None
 
-    oa, ob = outcomes(a), outcomes(b)
+    oa, ob = outcomes(a, instructions), outcomes(b, instructions_b)
     if not oa or not ob:
         return None
     shared = sorted(set(oa) & set(ob))
