@@ -463,3 +463,46 @@ def test_opposite_task_rate_batched_equals_serial():
     assert key(batched) == key(serial)
     for a, b in zip(serial["per_episode"], batched["per_episode"]):
         assert b["sum_reward"] == pytest.approx(a["sum_reward"], abs=1e-6)
+
+
+def test_task_envs_checks_the_policy_and_closes_every_env_on_any_exit(monkeypatch):
+    """The one per-task skeleton of `evaluate` and `opposite_task_rate`: n envs for the policy's
+    cameras, checked against its dimensions, all closed whether the body ends, raises, or the
+    check itself refuses the policy."""
+    from robodual.evaluation import rollout
+
+    made = []
+
+    class Env:
+        action_dim, proprio_dim, task = 4, 4, "drawer-open"
+
+        def __init__(self, *a, **kw):
+            self.closed, self.kw = False, kw
+            made.append(self)
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(rollout, "make_env", Env)
+
+    class Policy:
+        image_keys, image_size, action_dim, proprio_dim = ["observation.images.topview"], 16, 4, 4
+
+    with rollout.task_envs(Policy(), "metaworld", "drawer-open", 3, seed=7) as envs:
+        assert len(envs) == 3 and not any(e.closed for e in envs)
+        assert envs[0].kw == {"seed": 7, "cameras": ["topview"], "image_size": 16}
+    assert len(made) == 3 and all(e.closed for e in made)
+
+    made.clear()
+    with pytest.raises(RuntimeError, match="inside"):
+        with rollout.task_envs(Policy(), "metaworld", "drawer-open", 2, seed=0, image_size=32):
+            raise RuntimeError("inside")
+    assert len(made) == 2 and all(e.closed for e in made) and made[0].kw["image_size"] == 32
+
+    made.clear()
+    wrong = Policy()
+    wrong.action_dim = 14
+    with pytest.raises(ValueError, match="action_dim is 14"):
+        with rollout.task_envs(wrong, "metaworld", "drawer-open", 2, seed=0):
+            pytest.fail("the body must not run for an incompatible policy")
+    assert len(made) == 2 and all(e.closed for e in made)

@@ -32,6 +32,7 @@ from .rollout import (
     parse_seeds,
     policy_cameras,
     success_stats,
+    task_envs,
 )
 from .vector import Controllers, Episode, run_episodes
 
@@ -98,8 +99,7 @@ def opposite_task_rate(
         raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    cams = policy_cameras(policy)
-    size = image_size or policy.image_size
+    policy_cameras(policy)  # a policy without cameras is refused before anything runs
     n = min(num_envs, episodes)
     results: list[EpisodeResult] = []
     per_scene: dict[str, dict] = {}
@@ -109,18 +109,11 @@ def opposite_task_rate(
         for scene in scenes:
             told = opposite_task(env_name, scene)
             texts = _texts(instructions, env_name, told)
-            envs = []
-            try:
-                for _ in range(n):
-                    envs.append(make_env(env_name, scene, seed=seeds[0], cameras=cams, image_size=size))
-                check_compatible(policy, envs[0])
+            with task_envs(policy, env_name, scene, n, seed=seeds[0], image_size=image_size) as envs:
                 limit = max_steps or envs[0].max_episode_steps
                 todo = [Episode(i, seeds[i], texts[i % len(texts)], record=False) for i in range(episodes)]
                 rs = [episode_result(scene, o) for o in
                       run_episodes(envs, ctl, todo, limit, on_done=lambda o: bar.update(1))]
-            finally:
-                for e in envs:
-                    e.close()
             results += rs
             per_scene[scene] = {"instructed_task": told, **_opposite_stats(rs), "per_instruction": {
                 text: _opposite_stats([r for r in rs if r.instruction == text]) for text in dict.fromkeys(texts)

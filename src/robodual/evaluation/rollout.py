@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,6 +134,23 @@ def check_compatible(policy, env) -> None:
         raise ValueError(f"policy proprio_dim is {policy.proprio_dim} but {env.task} has proprio_dim {env.proprio_dim}")
 
 
+@contextmanager
+def task_envs(policy, env_name: str, task: str, n: int, *, seed: int, image_size: int | None = None):
+    """`n` environments of `task`, made for `policy`'s cameras at `image_size` (None: the policy's)
+    and checked against its action and proprio dimensions; all are closed on leaving, whatever
+    happens inside. What an evaluation of one task steps together (`vector.run_episodes`)."""
+    cams, size = policy_cameras(policy), image_size or policy.image_size
+    envs = []
+    try:
+        for _ in range(n):
+            envs.append(make_env(env_name, task, seed=seed, cameras=cams, image_size=size))
+        check_compatible(policy, envs[0])
+        yield envs
+    finally:
+        for e in envs:
+            e.close()
+
+
 def episode_result(task: str, out) -> EpisodeResult:
     """The `EpisodeResult` of task `task` for an `evaluation.vector.EpisodeOutcome`."""
     ep = out.episode
@@ -187,8 +205,7 @@ def evaluate(
         raise ValueError(f"{episodes} episodes per task need at least {episodes} seeds, got {len(seeds)}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    cams = policy_cameras(policy)
-    size = image_size or policy.image_size
+    policy_cameras(policy)  # a policy without cameras is refused before anything runs
     if videos and video_camera is not None:
         valid = list(getattr(env_module(env_name), "CAMERAS", [video_camera]))
         if video_camera not in valid:
@@ -201,12 +218,8 @@ def evaluate(
     ctl = Controllers(policy, min(num_envs, episodes))
     try:
         for task in tasks:
-            envs = []
-            try:
-                for _ in range(min(num_envs, episodes)):
-                    envs.append(make_env(env_name, task, seed=seeds[0], cameras=cams, image_size=size))
+            with task_envs(policy, env_name, task, min(num_envs, episodes), seed=seeds[0], image_size=image_size) as envs:
                 env = envs[0]
-                check_compatible(policy, env)
                 if frame is not None:
                     view_cameras.append(video_camera or env.view_camera)
                 texts = (instructions or {}).get(task) or [env.instruction]
@@ -229,9 +242,6 @@ def evaluate(
                     res = episode_result(task, o)
                     res.video = paths.get(o.episode.index)
                     results.append(res)
-            finally:
-                for e in envs:
-                    e.close()
         summary = ctl.summary()
     finally:
         ctl.close()
