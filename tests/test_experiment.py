@@ -309,6 +309,17 @@ def test_the_report_is_self_contained(tiny):
     assert re.search(r"<tr><th>specialist</th>.*?<td>\d+ / \d+, p = [0-9.e-]+</td></tr>", robust)
 
 
+def test_episode_videos_shrink_so_a_row_of_many_tasks_fits_the_page():
+    from robodual.experiment.report import NAME_COLUMN, PAGE_WIDTH, _video, video_width
+
+    assert video_width(1) == video_width(2) == 256  # the evaluation's own size where it fits
+    for n in (4, 6, 8):
+        w = video_width(n)
+        assert w < 256 and NAME_COLUMN + n * (w + 18) <= PAGE_WIDTH, n  # 18: a cell's padding and borders
+    assert video_width(12) == video_width(50) == 96  # a floor: beyond it the table scrolls in its own box
+    assert 'style="width:109px"' in _video("AAAA", "dual drawer-open", video_width(8))
+
+
 def _claims_of(rates: dict[tuple[str, int], tuple[float, float, float]], bench_ratio: float = 5.0) -> dict:
     from robodual.experiment.results import claims
 

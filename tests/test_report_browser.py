@@ -134,6 +134,10 @@ def test_the_report_renders_in_chromium(tmp_path_factory, browser):
         # every section has visible content (height) and the claims table lists C1-C4
         heights = dt.evaluate("[...document.querySelectorAll('section')].map(s => s.getBoundingClientRect().height)")
         assert all(h > 40 for h in heights), heights
+        # nothing widens the page: a wide table scrolls inside its own box
+        assert dt.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+        assert dt.evaluate("[...document.querySelectorAll('div.scroll')].every(d => getComputedStyle(d).overflowX"
+                           " === 'auto')")
         claims = dt.evaluate("[...document.querySelectorAll('#s0 tbody tr td:first-child')].map(td => td.textContent)")
         assert claims == ["C1", "C2", "C3", "C4"]
         shot = dt.call("Page.captureScreenshot", format="png", captureBeyondViewport=True)

@@ -128,8 +128,8 @@ def episode_video(path: Path) -> str | None:
     return base64.b64encode(data).decode()
 
 
-def _video(b64: str, title: str) -> str:
-    return (f'<video class="ep" title="{html.escape(title)}" autoplay muted loop playsinline controls '
+def _video(b64: str, title: str, width: int = 256) -> str:
+    return (f'<video class="ep" style="width:{int(width)}px" title="{html.escape(title)}" autoplay muted loop playsinline controls '
             f'preload="auto" src="data:video/mp4;base64,{b64}"></video>')
 
 
@@ -143,7 +143,9 @@ def _pc(c: dict | None) -> str:
 
 def _table(head: list[str], rows: list[str], cls: str = "") -> str:
     th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
-    return f'<table class="{cls}"><thead><tr>{th}</tr></thead><tbody>{"".join(rows)}</tbody></table>'
+    # a table wider than the page scrolls inside its box instead of widening the page
+    return (f'<div class="scroll"><table class="{cls}"><thead><tr>{th}</tr></thead><tbody>{"".join(rows)}'
+            f"</tbody></table></div>")
 
 
 def _claims_html(res: dict) -> str:
@@ -277,8 +279,19 @@ def _bench_html(res: dict) -> str:
                                            '<p class="na">bench.json has no per-tick latencies.</p>')
 
 
+#: the page's content width in pixels (CSS body max-width less its padding) and the first column's
+PAGE_WIDTH, NAME_COLUMN = 1168, 150
+
+
+def video_width(n_tasks: int) -> int:
+    """The width in pixels of each episode video, so that one row of `n_tasks` videos beside the
+    policy's name fits the page: 256 (the evaluation's video size) down to 96 for many tasks."""
+    return max(96, min(256, (PAGE_WIDTH - NAME_COLUMN) // max(1, n_tasks) - 18))  # 18: cell padding, borders
+
+
 def _videos_html(res: dict, root: Path) -> str:
     size, spec = max(res["sizes"]), res["instructions"][0]
+    width = video_width(len(res["tasks"]))
     rows = []
     for p in res["config"]["policies"]:
         cells = []
@@ -286,7 +299,7 @@ def _videos_html(res: dict, root: Path) -> str:
             c = cell(res, p["name"], size, t, spec)
             video = episode_video(root / c["video"]) if c and c["video"] else None
             title = f"{p['name']} {t}"
-            cells.append(f"<td>{_video(video, title)}</td>" if video else '<td class="na">no video</td>')
+            cells.append(f"<td>{_video(video, title, width)}</td>" if video else '<td class="na">no video</td>')
         if any("<video" in x for x in cells):
             rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(cells)}</tr>")
     if not rows:
@@ -312,7 +325,7 @@ CSS = """body{font-family:sans-serif;margin:2em auto;max-width:1200px;color:#222
 h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 table{border-collapse:collapse;margin:.6em 0;font-size:13px}th,td{border:1px solid #ddd;padding:4px 8px;text-align:left;vertical-align:top}
 thead th{background:#f3f3f3}.ci,.n{color:#777;font-size:11px}.na{color:#999}.yes{background:#e3f4e3}.no{background:#f8e1e1}td.yes,td.no{white-space:nowrap}
-img.plot{max-width:100%;display:block;margin:.6em 0}video.ep{width:256px}
+img.plot{max-width:100%;display:block;margin:.6em 0}video.ep{width:256px;display:block}div.scroll{overflow-x:auto;max-width:100%}
 pre{background:#f7f7f7;padding:.8em;overflow:auto;font-size:12px;max-height:30em}"""
 
 
