@@ -186,3 +186,38 @@ def no_decay_names(model):
 
     names = {id(p): n for n, p in model.named_parameters()}
     return {names[id(p)] for p in parameter_groups(model, 0.01)[1]["params"]}
+
+
+@pytest.mark.parametrize("pooling, tokens", [("mean", 1), ("tokens+mean", 33)])
+def test_text_pooling_is_trained_saved_and_used_at_control_time(dataset, tmp_path, pooling, tokens):
+    run = tmp_path / pooling
+    ts.train_specialist(cfg(dataset, run, steps=2, text_pooling=pooling), progress=False)
+    policy = from_pretrained(run)
+    assert policy.config.text_pooling == pooling
+    lat, mask = policy.text_latents(["push the block", "push the block to the goal"])
+    assert lat.shape[:2] == mask.shape == (2, tokens) and mask[:, 0].all()
+    obs = {"observation.images.cam": np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
+    assert np.isfinite(policy.select_action(obs, "push the block")).all()
+
+
+def test_text_pooling_is_refused_where_it_means_nothing(dataset, tmp_path):
+    from robodual.policies.specialist_policy import SpecialistPolicyConfig
+
+    with pytest.raises(ValueError, match="text_pooling must be tokens or mean or tokens\\+mean, got 'max'"):
+        cfg(dataset, tmp_path / "a", text_pooling="max")
+    with pytest.raises(ValueError, match="text_pooling must be tokens for a dual specialist"):
+        cfg(dataset, tmp_path / "b", text_pooling="mean", generalist=str(tmp_path / "g"))
+    d = SpecialistPolicyConfig.from_dict(  # a checkpoint saved before the field: its token states, as then
+        {k: v for k, v in _saved_config(dataset, tmp_path).items() if k != "text_pooling"})
+    assert d.text_pooling == "tokens"
+    with pytest.raises(ValueError, match="text_pooling must be one of"):
+        SpecialistPolicyConfig.from_dict({**_saved_config(dataset, tmp_path), "text_pooling": "sum"})
+
+
+def _saved_config(dataset, tmp_path) -> dict:
+    import json
+
+    run = tmp_path / "saved"
+    if not run.exists():
+        ts.train_specialist(cfg(dataset, run, steps=2), progress=False)
+    return json.loads((latest_checkpoint(run) / "pretrained_model" / "config.json").read_text())

@@ -14,7 +14,7 @@ from diffusers import DDIMScheduler
 from torch import nn
 
 from ..common.images import images_to_tensor
-from ..common.text import TextEmbedder, shared_text_embedder
+from ..common.text import TEXT_POOLINGS, TextEmbedder, pool_text_states, shared_text_embedder
 from ..common.weights import load_weights, save_weights
 from ..data.stats import NormStats
 from ..records import GeneralistOutput, SpecialistCondition
@@ -39,6 +39,9 @@ class SpecialistPolicyConfig:
         text_encoder_path: specialist-only: the frozen text encoder whose token states stand in for
             the generalist's latents (None: the bundled all-MiniLM-L6-v2).
         text_max_tokens: instruction tokens kept.
+        text_pooling: specialist-only: what of the encoder's output the latents are (`common.text.
+            TEXT_POOLINGS`): "tokens" (its token states), "mean" (its sentence embedding, one
+            token) or "tokens+mean" (both); a dual policy's latents are the generalist's.
         temporal_aggregation: average the overlapping chunks of the last steps (paper, section 3.2)
             instead of executing each chunk open-loop.
         generalist_path: dual system: the generalist the specialist was trained with (a policy
@@ -53,6 +56,7 @@ class SpecialistPolicyConfig:
     action_key: str = "action"
     text_encoder_path: str | None = None
     text_max_tokens: int = 32
+    text_pooling: str = "tokens"
     temporal_aggregation: bool = True
     generalist_path: str | None = None
     generalist_fingerprint: str | None = None
@@ -65,6 +69,9 @@ class SpecialistPolicyConfig:
                              f"{type(self.specialist).__name__}")
         if self.text_max_tokens <= 0:
             raise ValueError(f"specialist policy config: text_max_tokens must be > 0, got {self.text_max_tokens}")
+        if self.text_pooling not in TEXT_POOLINGS:
+            raise ValueError(f"specialist policy config: text_pooling must be one of {TEXT_POOLINGS}, got "
+                             f"{self.text_pooling!r}")
         if self.latency_max is not None and self.latency_max < 0:
             raise ValueError(f"specialist policy config: latency_max must be >= 0, got {self.latency_max}")
 
@@ -83,6 +90,7 @@ class SpecialistPolicyConfig:
             "action_key": self.action_key,
             "text_encoder_path": self.text_encoder_path,
             "text_max_tokens": self.text_max_tokens,
+            "text_pooling": self.text_pooling,
             "temporal_aggregation": self.temporal_aggregation,
             "generalist_path": self.generalist_path,
             "generalist_fingerprint": self.generalist_fingerprint,
@@ -241,7 +249,7 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         return self._text
 
     def text_latents(self, instructions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        lat, mask = self.text.encode(instructions)
+        lat, mask = pool_text_states(*self.text.encode(instructions), self.config.text_pooling)
         return lat.to(self.device), mask.to(self.device)
 
     def build_condition(

@@ -161,6 +161,9 @@ class SpecialistTrainConfig(TrainConfig):
             generalist's is s - tau; "generalist": the paper's released code's pairing, the
             generalist's frame t uniform and s = t + tau clipped at the episode's end (skews s
             towards episode ends; an ablation arm).
+        text_pooling: specialist-only: the latents made of the frozen text encoder's output,
+            "tokens" (its token states), "mean" (its sentence embedding) or "tokens+mean"
+            (`common.text.TEXT_POOLINGS`); a dual specialist's latents are the generalist's.
     """
 
     preset: str = "cpu"
@@ -168,10 +171,17 @@ class SpecialistTrainConfig(TrainConfig):
     cache: str | None = None
     latency_max: int | None = None
     latency_pairing: str = "specialist"
+    text_pooling: str = "tokens"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from ..common.text import TEXT_POOLINGS
         from ..policies.conditioning import LATENCY_PAIRINGS
+
+        _check(self.text_pooling in TEXT_POOLINGS, "text_pooling", " or ".join(TEXT_POOLINGS), self.text_pooling)
+        _check(self.text_pooling == "tokens" or not self.generalist, "text_pooling",
+               "tokens for a dual specialist (its latents are the generalist's, not the text encoder's)",
+               self.text_pooling)
 
         _check(self.preset in ("paper", "cpu"), "preset", "paper or cpu", self.preset)
         _check(self.latency_pairing in LATENCY_PAIRINGS, "latency_pairing", " or ".join(LATENCY_PAIRINGS),

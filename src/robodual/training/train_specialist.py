@@ -47,7 +47,7 @@ def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim:
             s.image_size = tc.image_size
         spec.validate()
     extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": int(ds.features[image_keys[0]]["shape"][0])}
-    return SpecialistPolicyConfig(specialist=spec, extra=extra)
+    return SpecialistPolicyConfig(specialist=spec, text_pooling=tc.text_pooling, extra=extra)
 
 
 def train_specialist(tc: SpecialistTrainConfig, resume: bool = False, progress: bool = True) -> Path:
