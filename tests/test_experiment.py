@@ -86,6 +86,41 @@ def test_toml_and_yaml_give_the_same_plan(tmp_path):
     assert [s.hash for s in Plan(a).steps] == [s.hash for s in Plan(b).steps]
 
 
+def test_only_keeps_what_the_named_policies_need_with_the_full_plans_directories(tmp_path, capsys):
+    cfg = parse_config(_raw())
+    full = {s.hash: s for s in Plan(cfg).steps}
+    part = Plan(cfg).select(["dual-no-latents"])
+    assert all(s.hash in full for s in part.steps)  # the same steps and directories, not new ones
+    titles = [s.title for s in part.steps]
+    # the dual ablation at its one size (2), its generalist trained there but not evaluated, and the data
+    assert [s.kind for s in part.steps].count("eval") == 1 and any("eval dual-no-latents @ 2" in t for t in titles)
+    assert any("train generalist generalist @ 2" in t for t in titles)
+    assert not any("generalist @ 1" in t or t.startswith("eval generalist") or "specialist specialist" in t
+                   for t in titles), titles
+    assert {s.kind for s in part.steps} == {"collect", "subset", "train_generalist", "cache", "train_specialist", "eval"}
+    assert [s.kind for s in part.steps].count("subset") == 1
+    # every dependency of a kept step is kept, in an order where each follows its dependencies
+    seen = set()
+    for s in part.steps:
+        assert all(d.hash in seen for d in s.deps.values()), s.title
+        seen.add(s.hash)
+    with_gen = Plan(cfg).select(["dual", "generalist", "bench"])
+    kinds = [s.kind for s in with_gen.steps]
+    assert kinds.count("bench") == 1 and any(s.title.startswith("eval generalist") for s in with_gen.steps)
+    for bad, msg in ((["dual", "nope"], "unknown: nope"), ([], "none given"), ([" "], "none given")):
+        with pytest.raises(ValueError, match=msg) as e:
+            Plan(cfg).select(bad)
+        assert "valid: specialist, generalist, dual, dual-no-latents, bench" in str(e.value)
+    # the CLI refuses a wrong name in one line before anything is written
+    from robodual.cli.main import main
+
+    out = tmp_path / "out"
+    assert main(["experiment", "run", str(_write(tmp_path, text=TINY_TOML, name="x.toml")), "--out", str(out),
+                 "--only", "dual,duel"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown: duel" in err[0] and not (out / "steps").exists()
+
+
 def test_the_cli_reports_a_bad_config_in_one_line(tmp_path, capsys):
     from robodual.cli.main import main
 

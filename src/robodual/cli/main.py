@@ -212,7 +212,7 @@ def cmd_experiment_run(a: argparse.Namespace) -> None:
     executor = make_executor(a.executor, folder=os.path.join(a.out, "submitit"), **options)
     try:
         res = run_experiment(cfg, a.out, executor, device=a.device, threads=a.threads, report=not a.no_report,
-                             num_envs=a.num_envs)
+                             num_envs=a.num_envs, only=a.only.split(",") if a.only is not None else None)
     except StepFailed as e:
         print(f"robodual: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
@@ -383,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     xr.add_argument("--num-envs", type=int, default=None,
                     help="environments each evaluation steps together (overrides experiment.num_envs)")
     xr.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    xr.add_argument("--only", default=None, metavar="NAME,...",
+                    help="run only what these policies (or bench) need: their training, evaluation and the steps "
+                         "those read from, in the whole config's step directories (a later full run reuses them)")
     xr.set_defaults(fn=cmd_experiment_run)
     xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps")
     xrep.add_argument("dir", help="an experiment directory")

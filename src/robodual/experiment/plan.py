@@ -11,7 +11,8 @@ and 3) share its directory.
 Layout of an experiment directory::
 
     DIR/config.json          the experiment config as parsed
-    DIR/plan.json            every step: kind, hash, directory, title, dependencies, labels
+    DIR/plan.json            every step: kind, hash, directory, title, dependencies, labels; and
+                             "only": the policies a run was limited to (`Plan.select`; null: all)
     DIR/steps/<kind>-<hash>/ step.json (inputs), what the step writes, done.json (the marker)
     DIR/results.json, DIR/report.html
 """
@@ -98,7 +99,43 @@ class Plan:
         self.cfg = cfg
         self.steps: list[Step] = []
         self._by_hash: dict[str, Step] = {}
+        self.only: list[str] | None = None  # `select`'s policy names (None: the whole plan)
         self._build()
+
+    def select(self, names: list[str]) -> "Plan":
+        """Keep only what the policies `names` need (the name "bench" stands for the benchmark):
+        their training and evaluation steps and, transitively, every step those read from (a
+        dual policy's generalist is trained, and evaluated only if it is named too). The steps
+        kept are the full plan's, with the same hashes and directories, so a later run of the
+        whole config reuses them. Returns the plan itself."""
+        valid = [p.name for p in self.cfg.policies] + (["bench"] if self.cfg.bench.enabled else [])
+        names = [str(n).strip() for n in names if str(n).strip()]
+        unknown = [n for n in names if n not in valid]
+        if not names or unknown:
+            raise ValueError(f"experiment: --only must name policies of the config (or bench), comma-separated; "
+                             f"{'unknown: ' + ', '.join(unknown) if unknown else 'none given'}; valid: {', '.join(valid)}")
+        chosen = set(names)
+
+        def wanted(s: Step) -> bool:
+            for lab in s.labels:
+                if lab.get("pretrain"):
+                    continue  # pretraining is kept only as a dependency of what is chosen
+                if lab.get("policy") in chosen and (s.kind == "eval" or s.kind.startswith("train")):
+                    return True
+                if lab.get("bench") and "bench" in chosen:
+                    return True
+            return False
+
+        keep: set[str] = set()
+        todo = [s for s in self.steps if wanted(s)]
+        while todo:
+            s = todo.pop()
+            if s.hash not in keep:
+                keep.add(s.hash)
+                todo.extend(s.deps.values())
+        self.steps = [s for s in self.steps if s.hash in keep]
+        self.only = names
+        return self
 
     def _add(self, step: Step, label: dict | None = None) -> Step:
         step = self._by_hash.setdefault(step.hash, step)
@@ -228,6 +265,6 @@ class Plan:
             if not (sd / STEP_FILE).is_file():
                 atomic_write_json(s.spec(), sd / STEP_FILE)
         atomic_write_json({"steps": [{**s.spec(), "dir": s.name, "labels": s.labels, "units": s.units}
-                                     for s in self.steps]}, root / "plan.json")
+                                     for s in self.steps], "only": self.only}, root / "plan.json")
         cfg = asdict(self.cfg)
         atomic_write_json(cfg, root / "config.json")

@@ -102,7 +102,7 @@ def gather(root: Path) -> dict:
                "step_devices": sorted({s["device"] for s in steps if s["device"]})}
     res = {
         "name": config["run"]["name"], "config": config, "machine": machine,
-        "steps": steps, "missing_steps": missing,
+        "steps": steps, "missing_steps": missing, "only": plan.get("only"),
         "cpu_time_s": round(sum(s["cpu_s"] for s in steps), 1),
         "wall_time_s": round(sum(s["elapsed_s"] for s in steps), 1),
         "sizes": config["data"]["sizes"], "tasks": _task_order(success),

@@ -150,10 +150,13 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, executor: Executor | None = None, *,
                    device: str | None = None, threads: int | None = None, progress: bool = True,
-                   report: bool = True, num_envs: int | None = None) -> dict:
-    """Validate, plan, run, and (by default) write results.json and report.html."""
+                   report: bool = True, num_envs: int | None = None, only: list[str] | None = None) -> dict:
+    """Validate, plan, run, and (by default) write results.json and report.html. `only`: run just
+    what these policies need (`Plan.select`; None: the whole plan)."""
     validate(cfg)
     plan = Plan(cfg)
+    if only is not None:
+        plan.select(only)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     res = run_plan(plan, root, executor, device=device or cfg.run.device,
