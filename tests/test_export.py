@@ -101,7 +101,21 @@ def test_the_artefact_holds_what_the_loader_needs(exported):
     assert cfg["inputs"][1]["shape"] == [1, 3, 16, 16] and cfg["inputs"][2]["shape"] == [1, 32, 384]
     assert cfg["guidance_scale"] == 3.0 and cfg["num_inference_steps"] == 5 and cfg["aggregation_m"] == 0.1
     assert cfg["check"]["max_abs_diff"] < TOL
+    assert cfg["text_pooling"] == "tokens"
     assert ExportedPolicy(out).instructions == INSTRUCTIONS
+
+
+def test_a_sentence_pooled_policy_exports_its_one_latent_token(tmp_path):
+    policy = tiny_policy()
+    policy.config.text_pooling = "mean"
+    out = export_policy(policy, tmp_path / "artefact", instructions=INSTRUCTIONS)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["text_pooling"] == "mean" and cfg["inputs"][2]["shape"] == [1, 1, 384]
+    runner = ExportedPolicy(out, threads=1)
+    obs, noise = observation(np.random.default_rng(3), policy=policy), np.random.default_rng(4).standard_normal(
+        (8, 4)).astype(np.float32)
+    got = runner.predict_chunk(obs, INSTRUCTIONS[1], noise=noise, normalized=True)
+    assert np.abs(got - eager_chunk(policy, obs, noise, INSTRUCTIONS[1])).max() < TOL
 
 
 def test_chunk_parity_with_the_eager_policy_on_fixed_inputs(exported):

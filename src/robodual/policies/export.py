@@ -263,6 +263,7 @@ def export_policy(
             "text_latents_file": TEXT_LATENTS_NAME if table is not None else None,
             "text_encoder_path": pcfg.text_encoder_path,
             "text_max_tokens": pcfg.text_max_tokens,
+            "text_pooling": pcfg.text_pooling,
             "generalist_actions": has_gen,
             "generalist_action_stats": GENERALIST_ACTION_STATS if GENERALIST_ACTION_STATS in policy.stats else None,
             "generalist_path": pcfg.generalist_path,
