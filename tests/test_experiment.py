@@ -231,6 +231,20 @@ def test_a_rerun_skips_every_step(tiny, tmp_path):
     assert res["ran"] == [] and len(res["skipped"]) == len(Plan(load_config(cfg_path)).steps)
 
 
+def test_a_run_limited_by_only_still_reports_every_finished_step_of_the_config(tiny, tmp_path):
+    import json
+
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    cfg = load_config(cfg_path)
+    res = run_experiment(cfg, root, InlineExecutor(), progress=False, report=False, only=["specialist"])
+    assert res["ran"] == [] and 0 < len(res["skipped"]) < len(Plan(cfg).steps)  # only its own steps were looked at
+    plan = json.loads((root / "plan.json").read_text())
+    assert plan["only"] == ["specialist"] and len(plan["steps"]) == len(Plan(cfg).steps)
+    page = write_report(root).read_text()
+    assert "The last run was limited to specialist (--only)" in page and "<th>dual-no-latents</th>" in page
+
+
 def test_a_changed_budget_reruns_only_that_policys_steps(tiny, tmp_path):
     _, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")

@@ -12,7 +12,8 @@ Layout of an experiment directory::
 
     DIR/config.json          the experiment config as parsed
     DIR/plan.json            every step: kind, hash, directory, title, dependencies, labels; and
-                             "only": the policies a run was limited to (`Plan.select`; null: all)
+                             "only": the policies the last run was limited to (`Plan.select`; null:
+                             all); the plan is still the whole config's
     DIR/steps/<kind>-<hash>/ step.json (inputs), what the step writes, done.json (the marker)
     DIR/results.json, DIR/report.html
 """

@@ -347,8 +347,8 @@ def render_html(res: dict, root: Path) -> str:
     note = (f'<p class="no">{len(res["missing_steps"])} step(s) have not finished; their results are missing.</p>'
             if res["missing_steps"] else "")
     if res.get("only"):
-        note += (f'<p class="na">This run was limited to {html.escape(", ".join(res["only"]))} (--only) and what '
-                 "they need; the config's other policies were not run.</p>")
+        note += (f'<p class="na">The last run was limited to {html.escape(", ".join(res["only"]))} (--only) and '
+                 "what they need; the report shows every step of the config that has finished.</p>")
     return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(res["name"])}</title>'
             f'<style>{CSS}</style></head><body><h1>{html.escape(res["name"])}</h1>'
             f'<p>robodual experiment report: {len(res["config"]["policies"])} policies, tasks '
