@@ -159,13 +159,15 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, executor: Executor | 
         plan.select(only)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    res = run_plan(plan, root, executor, device=device or cfg.run.device,
-                   threads=threads if threads is not None else cfg.run.threads, progress=progress,
-                   num_envs=num_envs if num_envs is not None else cfg.run.num_envs)
-    if only is not None:  # the report covers the whole config: what this and earlier runs finished
-        full = Plan(cfg)
-        full.only = plan.only
-        full.write(root)
+    try:
+        res = run_plan(plan, root, executor, device=device or cfg.run.device,
+                       threads=threads if threads is not None else cfg.run.threads, progress=progress,
+                       num_envs=num_envs if num_envs is not None else cfg.run.num_envs)
+    finally:
+        if only is not None:  # the report covers the whole config, also after a failed or killed run
+            full = Plan(cfg)
+            full.only = plan.only
+            full.write(root)
     if report:
         from .report import write_report
 
