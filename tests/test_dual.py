@@ -101,6 +101,60 @@ def test_a_dual_specialist_trains_with_the_generalist_first_pairing(dual, tmp_pa
     assert isinstance(from_pretrained(run), DualPolicy)
 
 
+# --- noise on the generalist's actions (training only) ------------------------------------------
+def test_generalist_action_noise_is_gaussian_snapped_to_bin_centres_and_off_at_zero():
+    from robodual.generalist.action_tokenizer import ActionTokenizer
+    from robodual.training.augment import perturb_generalist_actions
+
+    tok = ActionTokenizer(300, 256)
+    clean = tok.discretize(torch.rand(4000, 8, 4) * 1.2 - 0.6)  # bin centres well inside [-1, 1]
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert perturb_generalist_actions(clean, 0.0, tok, g) is clean and torch.equal(g.get_state(), state)
+    out = perturb_generalist_actions(clean, 0.1, tok, torch.Generator().manual_seed(1))
+    assert torch.equal(out, perturb_generalist_actions(clean, 0.1, tok, torch.Generator().manual_seed(1)))
+    assert torch.equal(tok.discretize(out), out)  # every entry is a centre the generalist can emit
+    delta = out - clean
+    assert abs(float(delta.std()) - (0.1 ** 2 + (2 / 256) ** 2 / 12) ** 0.5) < 0.003  # the std asked for
+    assert abs(float(delta.mean())) < 0.002 and float((delta == 0).float().mean()) < 0.05
+    edge = perturb_generalist_actions(torch.full((1000, 1, 1), tok.centers[-1].item()), 0.5, tok,
+                                      torch.Generator().manual_seed(2))
+    assert float(edge.max()) <= 1.0 and float(edge.min()) >= -1.0  # clipped to the range, as bins are
+
+
+def test_dual_training_batches_carry_the_noisy_generalist_chunk_and_nothing_else_changes(dual):
+    from robodual.training.train_specialist import build_task
+
+    def batch(noise):
+        tc = SpecialistTrainConfig(dataset=str(dual["dataset"]), out="unused", steps=1, batch_size=64,
+                                   logger="none", random_shift=0, overrides=dict(SPEC_TINY),
+                                   generalist=str(dual["generalist_run"]), cache=str(dual["cache"]),
+                                   generalist_action_noise=noise)
+        return build_task(tc, torch.device("cpu")).make_batch(np.random.default_rng(0),
+                                                              torch.Generator().manual_seed(0))
+
+    clean = batch(0.0)
+    noisy = batch(0.3)
+    for k in ("state", "actions", "action_mask", "age"):
+        assert torch.equal(clean[k], noisy[k]), k  # the same frames, offsets and targets
+    a, b = clean["generalist"].actions, noisy["generalist"].actions
+    assert torch.equal(clean["generalist"].latents, noisy["generalist"].latents)
+    assert float((a != b).float().mean()) > 0.9  # (almost) every entry moved ...
+    assert 0.15 < float((b - a).std()) < 0.35  # ... by about the std asked for (less where clipped)
+    from robodual.generalist.action_tokenizer import ActionTokenizer
+
+    assert torch.equal(ActionTokenizer(300, 256).discretize(b), b)  # still bin centres
+
+
+def test_generalist_action_noise_is_validated_by_name(dual, tmp_path):
+    base = dict(dataset=str(dual["dataset"]), out=str(tmp_path / "r"))
+    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="generalist_action_noise must be a finite number >= 0"):
+            SpecialistTrainConfig(**base, generalist=str(dual["generalist_run"]), generalist_action_noise=bad)
+    with pytest.raises(ValueError, match="generalist_action_noise must be 0 without a generalist"):
+        SpecialistTrainConfig(**base, generalist_action_noise=0.1)
+
+
 def test_batched_window_matches_the_scalar_one():
     gen = torch.randn(4, 6, 2)
     ages = torch.tensor([0, 2, 5, 9])

@@ -71,6 +71,12 @@ def tiny(tmp_path_factory):
     (lambda r: r["policy"][0].update(evaluate=False), "policy 'specialist': evaluate must be true unless it is the "
      "generalist of a dual policy"),
     (lambda r: r["policy"][1].update(evaluate="no"), "policy 'generalist': evaluate must be true or false"),
+    (lambda r: r["policy"][0]["train"].update(generalist_action_noise=0.2), "policy 'specialist': train config: "
+     "generalist_action_noise must be 0 without a generalist"),
+    (lambda r: r["policy"][2]["train"].update(generalist_action_noise=-1), "policy 'dual': train config: "
+     "generalist_action_noise must be a finite number >= 0"),
+    (lambda r: r["policy"][2]["train"].update(text_pooling="mean"), "policy 'dual': train config: text_pooling must "
+     "be tokens for a dual specialist"),  # caught when the config is read, not when its step runs
 ])
 def test_bad_configs_are_refused_naming_the_field(edit, message):
     raw = _raw()
@@ -78,6 +84,13 @@ def test_bad_configs_are_refused_naming_the_field(edit, message):
     with pytest.raises(ValueError) as e:
         parse_config(raw)
     assert message in str(e.value)
+
+
+def test_a_dual_row_may_set_noise_on_the_generalist_actions():
+    raw = _raw()
+    raw["policy"][2]["train"]["generalist_action_noise"] = 0.35
+    cfg = parse_config(raw)
+    assert cfg.policies[2].train["generalist_action_noise"] == 0.35
 
 
 def test_toml_and_yaml_give_the_same_plan(tmp_path):

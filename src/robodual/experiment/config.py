@@ -383,6 +383,8 @@ class PolicySpec:
         table = self.train if table is None else table
         what = "train" if table is self.train else "pretrain"
         cls = GeneralistTrainConfig if self.kind == "generalist" else SpecialistTrainConfig
+        if self.kind == "dual":  # the experiment sets the generalist; checked as a dual config
+            extra.setdefault("generalist", "<generalist>")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(table) - known)
         if unknown:

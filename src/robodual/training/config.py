@@ -161,6 +161,11 @@ class SpecialistTrainConfig(TrainConfig):
             generalist's is s - tau; "generalist": the paper's released code's pairing, the
             generalist's frame t uniform and s = t + tau clipped at the episode's end (skews s
             towards episode ends; an ablation arm).
+        generalist_action_noise: dual: std (normalised action units) of Gaussian noise added to
+            every training sample's generalist chunk, which is then snapped back to the bin
+            centres (0: off, the paper). The cache holds the generalist's outputs on its own
+            training frames, where it is more accurate than on new episodes; the noise stands in
+            for that gap.
         text_pooling: specialist-only: the latents made of the frozen text encoder's output,
             "tokens" (its token states), "mean" (its sentence embedding) or "tokens+mean"
             (`common.text.TEXT_POOLINGS`); a dual specialist's latents are the generalist's.
@@ -171,6 +176,7 @@ class SpecialistTrainConfig(TrainConfig):
     cache: str | None = None
     latency_max: int | None = None
     latency_pairing: str = "specialist"
+    generalist_action_noise: float = 0.0
     text_pooling: str = "tokens"
 
     def __post_init__(self) -> None:
@@ -186,6 +192,12 @@ class SpecialistTrainConfig(TrainConfig):
         _check(self.preset in ("paper", "cpu"), "preset", "paper or cpu", self.preset)
         _check(self.latency_pairing in LATENCY_PAIRINGS, "latency_pairing", " or ".join(LATENCY_PAIRINGS),
                self.latency_pairing)
+        _check(_is_num(self.generalist_action_noise) and self.generalist_action_noise >= 0,
+               "generalist_action_noise", "a finite number >= 0",
+               self.generalist_action_noise)
+        _check(self.generalist_action_noise == 0 or bool(self.generalist), "generalist_action_noise",
+               "0 without a generalist (specialist-only training has no generalist actions)",
+               self.generalist_action_noise)
         if self.cache and not self.generalist:
             raise ValueError("train config: cache needs generalist (the run that made the cache)")
         _check(self.latency_max is None or (_is_int(self.latency_max) and self.latency_max >= 0), "latency_max",

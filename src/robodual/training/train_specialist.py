@@ -15,7 +15,7 @@ from ..data.sampler import ChunkSampler
 from ..policies.conditioning import latency_pairs, latency_pairs_generalist_first
 from ..policies.specialist_policy import GENERALIST_ACTION_STATS, SpecialistPolicy, SpecialistPolicyConfig
 from ..specialist.configuration import preset
-from .augment import random_shift
+from .augment import perturb_generalist_actions, random_shift
 from .config import SpecialistTrainConfig
 from .distributed import rank_and_world
 from .generalist_source import GeneralistSource
@@ -122,7 +122,11 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
                 s = sampler.draw(tc.batch_size, rng)  # this rank's shard
                 t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
             b = sampler.gather(s)
-            cond = {"generalist": gsrc.outputs(t, columns, rng), "age": torch.as_tensor(tau, device=device)}
+            gout = gsrc.outputs(t, columns, rng)
+            if tc.generalist_action_noise > 0:  # drawn from gen before the image shifts
+                gout.actions = perturb_generalist_actions(gout.actions, tc.generalist_action_noise,
+                                                          gsrc.generalist.tokenizer, gen)
+            cond = {"generalist": gout, "age": torch.as_tensor(tau, device=device)}
         return {
             "state": torch.as_tensor(b["state"], device=device),
             "actions": torch.as_tensor(b["actions"], device=device),
