@@ -164,8 +164,8 @@ class SpecialistTrainConfig(TrainConfig):
         generalist_action_noise: dual: std (normalised action units) of Gaussian noise added to
             every training sample's generalist chunk, which is then snapped back to the bin
             centres (0: off, the paper). The cache holds the generalist's outputs on its own
-            training frames, where it is more accurate than on new episodes; the noise stands in
-            for that gap.
+            training frames; where it is more accurate there than on new episodes, the noise
+            stands in for that gap.
         text_pooling: specialist-only: the latents made of the frozen text encoder's output,
             "tokens" (its token states), "mean" (its sentence embedding) or "tokens+mean"
             (`common.text.TEXT_POOLINGS`); a dual specialist's latents are the generalist's.

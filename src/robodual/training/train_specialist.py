@@ -123,9 +123,9 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
                 t, tau = latency_pairs(s, sampler.episode_start, latency_max, rng)
             b = sampler.gather(s)
             gout = gsrc.outputs(t, columns, rng)
-            if tc.generalist_action_noise > 0:  # drawn from gen before the image shifts
-                gout.actions = perturb_generalist_actions(gout.actions, tc.generalist_action_noise,
-                                                          gsrc.generalist.tokenizer, gen)
+            # drawn from gen before the image shifts (nothing is drawn at std 0)
+            gout.actions = perturb_generalist_actions(gout.actions, tc.generalist_action_noise,
+                                                      gsrc.generalist.tokenizer, gen)
             cond = {"generalist": gout, "age": torch.as_tensor(tau, device=device)}
         return {
             "state": torch.as_tensor(b["state"], device=device),
