@@ -93,6 +93,26 @@ def test_a_dual_row_may_set_noise_on_the_generalist_actions():
     assert cfg.policies[2].train["generalist_action_noise"] == 0.35
 
 
+def test_a_changed_default_redoes_the_rows_that_leave_it_unset_and_no_others():
+    def train_steps(edit=None) -> dict[str, tuple[str, dict]]:
+        raw = _raw()
+        if edit:
+            edit(raw)
+        return {s.labels[0]["policy"]: (s.hash, s.params["train"]) for s in Plan(parse_config(raw)).steps
+                if s.kind == "train_specialist"}
+
+    unset = train_steps()
+    old = train_steps(lambda r: r["policy"][0]["train"].update(text_pooling="tokens"))
+    written = train_steps(lambda r: r["policy"][0]["train"].update(text_pooling="mean"))
+    # text_pooling's default is "mean" now, "tokens" before: the hash covers the value in effect
+    assert unset["specialist"] == written["specialist"] and unset["specialist"][1]["text_pooling"] == "mean"
+    # stating the old default gives the step the hash it had when that was the default
+    assert "text_pooling" not in old["specialist"][1] and old["specialist"][0] != unset["specialist"][0]
+    # a dual specialist's latents are the generalist's whatever the default: its steps are unchanged
+    assert {k: v for k, v in unset.items() if k != "specialist"} == {k: v for k, v in old.items() if k != "specialist"}
+    assert all("text_pooling" not in params for name, (_, params) in unset.items() if name != "specialist")
+
+
 def test_toml_and_yaml_give_the_same_plan(tmp_path):
     a = load_config(_write(tmp_path, text=TINY_TOML))
     b = load_config(_write(tmp_path, raw=_raw()))

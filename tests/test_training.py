@@ -188,7 +188,7 @@ def no_decay_names(model):
     return {names[id(p)] for p in parameter_groups(model, 0.01)[1]["params"]}
 
 
-@pytest.mark.parametrize("pooling, tokens", [("mean", 1), ("tokens+mean", 33)])
+@pytest.mark.parametrize("pooling, tokens", [("mean", 1), ("tokens", 32), ("tokens+mean", 33)])
 def test_text_pooling_is_trained_saved_and_used_at_control_time(dataset, tmp_path, pooling, tokens):
     run = tmp_path / pooling
     ts.train_specialist(cfg(dataset, run, steps=2, text_pooling=pooling), progress=False)
@@ -198,6 +198,20 @@ def test_text_pooling_is_trained_saved_and_used_at_control_time(dataset, tmp_pat
     assert lat.shape[:2] == mask.shape == (2, tokens) and mask[:, 0].all()
     obs = {"observation.images.cam": np.zeros((16, 16, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
     assert np.isfinite(policy.select_action(obs, "push the block")).all()
+
+
+def test_text_pooling_defaults_to_the_sentence_embedding_and_a_run_resumes_as_it_began(dataset, tmp_path):
+    import json
+
+    assert cfg(dataset, tmp_path / "a").text_pooling == "mean"
+    assert cfg(dataset, tmp_path / "b", generalist=str(tmp_path / "g")).text_pooling == "tokens"  # the generalist's
+    run = tmp_path / "old"  # a run whose train_config.json was written before the field: token states then
+    ts.train_specialist(cfg(dataset, run, steps=2, text_pooling="tokens"), progress=False)
+    saved = json.loads((run / "train_config.json").read_text())
+    del saved["text_pooling"]
+    (run / "train_config.json").write_text(json.dumps(saved))
+    ts.train_specialist(cfg(dataset, run, steps=4), resume=True, progress=False)
+    assert from_pretrained(run).config.text_pooling == "tokens"
 
 
 def test_text_pooling_is_refused_where_it_means_nothing(dataset, tmp_path):

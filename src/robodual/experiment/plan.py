@@ -31,10 +31,26 @@ from .config import ExperimentConfig, PolicySpec
 #: Bump a kind's version when what its step writes changes: its directories (and all downstream) are redone.
 STEP_VERSIONS = {"collect": 1, "subset": 1, "train_generalist": 1, "cache": 1, "train_specialist": 1,
                  "eval": 1, "bench": 1}
+#: Training settings whose default changed while the kind's version stayed, with their value
+#: before. A step's hash covers the value in effect where it differs from that one: a row that
+#: leaves the setting unset is redone under the new default, and one that states the old value
+#: keeps the directory it had when that value was the default.
+DEFAULT_CHANGES = {"train_specialist": {"text_pooling": "tokens"}}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"
 STEP_FILE = "step.json"
+
+
+def _with_default_changes(kind: str, params: dict, resolved) -> dict:
+    """`params` as written, with each of the kind's DEFAULT_CHANGES settings as `resolved` (the
+    trainer's config) has it where that differs from its value before the change, absent where not."""
+    out = dict(params)
+    for name, before in DEFAULT_CHANGES.get(kind, {}).items():
+        out.pop(name, None)
+        if getattr(resolved, name) != before:
+            out[name] = getattr(resolved, name)
+    return out
 
 
 @dataclass
@@ -174,8 +190,11 @@ class Plan:
                 label = {"policy": p.name, "size": n}
                 if p.pretrain is None:
                     train = p.train_config("<dataset>", "<out>")
-                # the settings as written (a default is covered by robodual's version in the hash)
+                # the settings as written (a default is covered by robodual's version in the hash,
+                # one changed since by DEFAULT_CHANGES)
                 params = dict(p.train)
+                if p.kind != "generalist":
+                    params = _with_default_changes("train_specialist", params, train)
                 if p.kind == "generalist" and p.pretrain is not None:
                     pre_cfg = p.train_config("<dataset>", "<out>", table=p.pretrain)
                     pre = self._add(Step("train_generalist", {"train": dict(p.pretrain)}, {"data": pretrain_data},

@@ -144,7 +144,8 @@ class TrainConfig:
         unknown = sorted(set(d) - known - set(LEGACY_KEYS.get(cls.__name__, ())))
         if unknown:
             raise ValueError(f"train config {path}: unknown fields {unknown} for {cls.__name__}")
-        return cls(**{k: v for k, v in d.items() if k in known})
+        missing = {k: v for k, v in UNSAVED_DEFAULTS.get(cls.__name__, {}).items() if k not in d}
+        return cls(**missing, **{k: v for k, v in d.items() if k in known})
 
 
 @dataclass
@@ -167,8 +168,11 @@ class SpecialistTrainConfig(TrainConfig):
             training frames; where it is more accurate there than on new episodes, the noise
             stands in for that gap.
         text_pooling: specialist-only: the latents made of the frozen text encoder's output,
-            "tokens" (its token states), "mean" (its sentence embedding) or "tokens+mean"
-            (`common.text.TEXT_POOLINGS`); a dual specialist's latents are the generalist's.
+            "mean" (its sentence embedding, the default: paraphrases of a training instruction
+            are followed as well as the instruction itself, docs/experiments.md), "tokens" (its
+            token states, the default before) or "tokens+mean" (`common.text.TEXT_POOLINGS`).
+            None: "mean"; for a dual specialist, whose latents are the generalist's and not the
+            text encoder's, it resolves to "tokens" and may not be set to anything else.
     """
 
     preset: str = "cpu"
@@ -177,13 +181,15 @@ class SpecialistTrainConfig(TrainConfig):
     latency_max: int | None = None
     latency_pairing: str = "specialist"
     generalist_action_noise: float = 0.0
-    text_pooling: str = "tokens"
+    text_pooling: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         from ..common.text import TEXT_POOLINGS
         from ..policies.conditioning import LATENCY_PAIRINGS
 
+        if self.text_pooling is None:
+            self.text_pooling = "tokens" if self.generalist else "mean"
         _check(self.text_pooling in TEXT_POOLINGS, "text_pooling", " or ".join(TEXT_POOLINGS), self.text_pooling)
         _check(self.text_pooling == "tokens" or not self.generalist, "text_pooling",
                "tokens for a dual specialist (its latents are the generalist's, not the text encoder's)",
@@ -244,6 +250,12 @@ class GeneralistTrainConfig(TrainConfig):
         _check(self.lora_rank is None or (_is_int(self.lora_rank) and self.lora_rank >= 0), "lora_rank",
                "an integer >= 0", self.lora_rank)
 
+
+#: Fields whose default changed after train_config.json files were written without them, with the
+#: value such a run trained with: a resumed run goes on as it began.
+UNSAVED_DEFAULTS = {
+    "SpecialistTrainConfig": {"text_pooling": "tokens"},
+}
 
 #: Fields that train_config.json files written before the split may hold for the other trainer
 #: (they were one flat class); they are ignored on load.
