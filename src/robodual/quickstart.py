@@ -66,8 +66,10 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     tc = SpecialistTrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
                                 lr=plan.lr, save_every=max(1, plan.steps // 6),
                                 overrides={"guidance_scale": plan.guidance_scale},
-                                # the measured configuration (README): one instruction per task
-                                instruction_augmentation=False)
+                                # the measured configuration (README): one instruction per task and
+                                # the text encoder's token states (the trainer's defaults, augmentation
+                                # and the sentence embedding, did no better on these tasks: README)
+                                instruction_augmentation=False, text_pooling="tokens")
     train_specialist(tc, resume=(run / "train_config.json").exists())
     times["train_s"] = time.perf_counter() - t1
 
