@@ -26,16 +26,19 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .. import __version__
+from ..training.config import UNSAVED_DEFAULTS
 from .config import ExperimentConfig, PolicySpec
 
 #: Bump a kind's version when what its step writes changes: its directories (and all downstream) are redone.
 STEP_VERSIONS = {"collect": 1, "subset": 1, "train_generalist": 1, "cache": 1, "train_specialist": 1,
                  "eval": 1, "bench": 1}
 #: Training settings whose default changed while the kind's version stayed, with their value
-#: before. A step's hash covers the value in effect where it differs from that one: a row that
-#: leaves the setting unset is redone under the new default, and one that states the old value
-#: keeps the directory it had when that value was the default.
-DEFAULT_CHANGES = {"train_specialist": {"text_pooling": "tokens"}}
+#: before (the trainer's own record, `training.config.UNSAVED_DEFAULTS`). A step's hash covers the
+#: value in effect where it differs from that one: a row that leaves the setting unset is redone
+#: under the new default, and one that states the old value keeps the directory it had when that
+#: value was the default.
+DEFAULT_CHANGES = {"train_specialist": UNSAVED_DEFAULTS["SpecialistTrainConfig"],
+                   "train_generalist": UNSAVED_DEFAULTS.get("GeneralistTrainConfig", {})}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"

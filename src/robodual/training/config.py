@@ -252,7 +252,8 @@ class GeneralistTrainConfig(TrainConfig):
 
 
 #: Fields whose default changed after train_config.json files were written without them, with the
-#: value such a run trained with: a resumed run goes on as it began.
+#: value such a run trained with: a resumed run goes on as it began (and an experiment step's hash,
+#: `experiment.plan.DEFAULT_CHANGES`, tells the old default from the new).
 UNSAVED_DEFAULTS = {
     "SpecialistTrainConfig": {"text_pooling": "tokens"},
 }
