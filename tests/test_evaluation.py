@@ -448,6 +448,40 @@ def test_timestep_spacing_is_an_evaluation_time_override():
         EvalConfig(policy="p", tasks="t", out="o", timestep_spacing="first")
 
 
+def test_guidance_interval_is_an_evaluation_time_override():
+    """--guidance-interval changes a guided policy's action, a refused value leaves the policy as it
+    was, and the flag parses "low,high"."""
+    import torch
+
+    from robodual.cli.main import build_parser
+    from robodual.evaluation.config import EvalConfig
+
+    policy = _tiny_text_policy()
+    policy.set_guidance_scale(3.0)
+    rng = np.random.default_rng(0)
+    obs = {"observation.images.topview": rng.integers(0, 256, (16, 16, 3), dtype=np.uint8),
+           "observation.state": np.zeros(4, np.float32)}
+
+    def act():
+        policy.reset()
+        torch.manual_seed(0)
+        return policy.select_action(obs, "open the drawer")
+
+    every = act()
+    policy.set_guidance_interval(0.9, 1.0)
+    assert policy.config.specialist.guidance_interval == (0.9, 1.0)
+    assert not np.allclose(every, act())
+    with pytest.raises(ValueError, match="guidance_interval must be two numbers"):
+        policy.set_guidance_interval(0.9, 0.1)
+    assert policy.config.specialist.guidance_interval == (0.9, 1.0)
+    with pytest.raises(ValueError, match="eval config: guidance_interval must be two numbers low,high"):
+        EvalConfig(policy="p", tasks="t", out="o", guidance_interval=(1.0, 0.5))
+    a = build_parser().parse_args(["eval", "--policy", "p", "--tasks", "t", "--out", "o", "--guidance-interval", "0.9,1"])
+    assert a.guidance_interval == (0.9, 1.0)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["eval", "--policy", "p", "--tasks", "t", "--out", "o", "--guidance-interval", "a,b"])
+
+
 def test_opposite_task_rate_batched_equals_serial():
     """The opposite-task runs batch the policy across environments like `evaluate`, with the same
     episodes as one environment at a time (3 episodes on 2 envs: one env takes a second episode)."""

@@ -65,6 +65,9 @@ def tiny(tmp_path_factory):
     (lambda r: r.update(pretrain={"tasks": [], "episodes": 1}), "pretrain.tasks must be a non-empty list"),
     (lambda r: r["policy"][0].update(timestep_spacing="first"), "policy 'specialist': timestep_spacing must be one of"),
     (lambda r: r["policy"][1].update(timestep_spacing="leading"), "policy 'generalist': timestep_spacing must be one of"),
+    (lambda r: r["policy"][0].update(guidance_interval=[0.9, 0.1]), "policy 'specialist': guidance_interval must be "
+     "[low, high] with 0 <= low <= high <= 1"),
+    (lambda r: r["policy"][1].update(guidance_interval=[0.9, 1.0]), "policy 'generalist': guidance_interval must be"),
     (lambda r: r["policy"][0].update(staleness_limit=4), "policy 'specialist': staleness_limit must be an integer > 0 "
      "ticks, for a dual policy"),
     (lambda r: r["policy"][0]["train"].update(latency_pairing="t"), "latency_pairing must be specialist or generalist"),
@@ -194,15 +197,16 @@ def test_the_plan_shares_steps_and_hashes_only_inputs():
     assert len([s for s in plan2.steps if s.kind == "eval"]) == 10 + 1
     # so do evaluation-time spacing and staleness variants; setting them changes only their evaluation
     raw["policy"].append({**raw["policy"][2], "name": "dual-leading", "ablates": "dual", "timestep_spacing": "leading",
-                          "staleness_limit": 7, "sizes": [2]})
+                          "staleness_limit": 7, "guidance_interval": [0.9, 1], "sizes": [2]})
     plan3 = Plan(parse_config(raw))
     assert len([s for s in plan3.steps if s.kind == "train_specialist"]) == 5
     evals = {s.title: s for s in plan3.steps if s.kind == "eval"}
     assert len(evals) == 10 + 2
     lead = evals["eval dual-leading @ 2 (train)"]
     assert lead.params["timestep_spacing"] == "leading" and lead.params["staleness_limit"] == 7
+    assert lead.params["guidance_interval"] == [0.9, 1.0]
     assert lead.deps["policy"].hash == evals["eval dual @ 2 (train)"].deps["policy"].hash
-    assert "timestep_spacing" not in evals["eval dual @ 2 (train)"].params  # unchanged hashes elsewhere
+    assert not {"timestep_spacing", "guidance_interval"} & set(evals["eval dual @ 2 (train)"].params)  # unchanged hashes elsewhere
     # a generalist trained only for its dual policies: its evaluations go, the rest stays as it was
     raw["policy"][1]["evaluate"] = False
     plan4 = Plan(parse_config(raw))

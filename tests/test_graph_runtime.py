@@ -55,6 +55,19 @@ def test_ort_matches_eager_with_and_without_guidance(scale):
     assert (other - got).abs().max() > 1e-3
 
 
+def test_guidance_interval_is_in_the_graph_and_its_key():
+    """A graph guides the steps the config's interval selects, as eager does, and a changed interval
+    gets a graph of its own (not the cached one of the old interval)."""
+    model = model_of()
+    cond = make_cond(B=2, L=5)
+    ref_all, got_all = both(model, cond, 3.0)
+    model.cfg.guidance_interval = (0.75, 1.0)  # the first of [99, 74, 50, 25, 0] only
+    ref, got = both(model, cond, 3.0)
+    assert (got - ref).abs().max() < TOL_GUIDED
+    assert (got - got_all).abs().max() > 1e-3
+    assert sessions(model) == 2
+
+
 def test_dual_condition_and_leading_spacing_match_eager():
     model = model_of(use_generalist_actions=True, timestep_spacing="leading")
     cond = make_cond(B=1, L=7)

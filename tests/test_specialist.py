@@ -133,6 +133,67 @@ def test_sampling_with_guidance_scale_one_equals_conditional_only():
     assert g3.abs().max() <= 1.0 + 1e-6  # clip_sample keeps normalised actions in range
 
 
+def _manual_guided_loop(model, sched, cond, noise, scale, guide_at):
+    """The plain DDIM loop, guided on the steps listed in guide_at, the conditional branch elsewhere."""
+    B = cond.batch_size
+    enc = model.encode_condition(cond)
+    drop = {k: torch.ones(B, dtype=torch.bool) for k in model.cfg.guided_conditions}
+    uenc = model.encode_condition(cond, drop)
+    sched.set_timesteps(model.cfg.num_inference_steps)
+    x = noise.clone()
+    with torch.no_grad():
+        for i, t in enumerate(sched.timesteps):
+            c = model.denoise(x, t.expand(B), enc)
+            out = guided(c, model.denoise(x, t.expand(B), uenc), scale) if i in guide_at else c
+            x = sched.step(out, t, x).prev_sample
+    return x
+
+
+@pytest.mark.parametrize("spacing", ["linspace", "leading"])
+def test_guidance_interval_guides_only_the_steps_inside_it(spacing):
+    """guidance_interval picks steps by noise level t / (T - 1): (0.75, 1) is the first step of
+    linspace's [99, 74, 50, 25, 0] (and of leading's [80, 60, ..]); (0, 1) is every step (the paper);
+    an interval no step falls in is the conditional model; fast and eager paths agree."""
+    cfg = tiny_cfg(timestep_spacing=spacing)
+    model = SpecialistModel(cfg).eval()
+    randomize(model)
+    sched = make_scheduler(cfg)
+    cond = make_cond()
+    noise = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1))
+    sched.set_timesteps(cfg.num_inference_steps)
+    assert diffusion.guided_steps(cfg, sched.timesteps) == [True] * 5  # the default: every step
+    every = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="eager")
+    torch.testing.assert_close(every, _manual_guided_loop(model, sched, cond, noise, 3.0, range(5)), rtol=0, atol=1e-4)
+    model.cfg.guidance_interval = (0.75, 1.0)
+    assert diffusion.guided_steps(cfg, sched.timesteps) == [True, False, False, False, False]
+    first = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="eager")
+    torch.testing.assert_close(first, _manual_guided_loop(model, sched, cond, noise, 3.0, [0]), rtol=0, atol=1e-4)
+    fast = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="fast")
+    torch.testing.assert_close(fast, first, rtol=0, atol=1e-4)
+    unguided = sample(model, sched, cond, guidance_scale=1.0, noise=noise, inference="eager")
+    assert (first - every).abs().max() > 1e-3 and (first - unguided).abs().max() > 1e-4
+    model.cfg.guidance_interval = (0.3, 0.45)  # between 0.253 and 0.505 (linspace), 0.202 and 0.404 (leading)
+    if spacing == "leading":
+        model.cfg.guidance_interval = (0.45, 0.55)
+    assert not any(diffusion.guided_steps(cfg, sched.timesteps))
+    none = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="fast")
+    torch.testing.assert_close(none, unguided, rtol=0, atol=1e-4)
+
+
+def test_guidance_interval_is_validated_and_saved():
+    for bad in [(0.5, 0.2), (-0.1, 1.0), (0.0, 1.5), (0.0,), (0.0, float("nan")), (True, 1.0), "0,1"]:
+        with pytest.raises(ValueError, match=r"guidance_interval must be two numbers \(low, high\) with 0 <= low"):
+            tiny_cfg(guidance_interval=bad)
+    cfg = tiny_cfg(guidance_interval=[0.9, 1.0])  # a list, as JSON stores it
+    assert cfg.guidance_interval == (0.9, 1.0)
+    d = cfg.to_dict()
+    assert d["guidance_interval"] == [0.9, 1.0]
+    assert SpecialistConfig.from_dict(d).guidance_interval == (0.9, 1.0)
+    del d["guidance_interval"]  # a config saved before the field: every step, as it was sampled
+    assert SpecialistConfig.from_dict(d).guidance_interval == (0.0, 1.0)
+    assert paper().guidance_interval == (0.0, 1.0)
+
+
 @pytest.mark.parametrize("spacing", ["linspace", "trailing", "leading"])
 def test_scheduler_round_trip_and_exact_predictor(spacing):
     """With a perfect clean-sample predictor, 5 DDIM steps recover the sample from pure noise."""

@@ -52,6 +52,13 @@ def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _numbers(s: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in _csv(s))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, e.g. 0.9,1.0, got {s!r}") from None
+
+
 def _json_object(s: str) -> dict:
     try:
         v = json.loads(s)
@@ -85,6 +92,8 @@ def add_config_args(parser: argparse.ArgumentParser, cls: type, *, rename: dict[
             kw["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(tp) is list:
             kw["type"], kw["metavar"] = _csv, "A,B,..."
+        elif typing.get_origin(tp) is tuple and all(a in (int, float) for a in typing.get_args(tp) if a is not Ellipsis):
+            kw["type"], kw["metavar"] = _numbers, "X,Y"
         elif tp is dict or typing.get_origin(tp) is dict:
             kw["type"], kw["metavar"] = _json_object, "JSON"
         elif tp in (int, float, str):

@@ -37,6 +37,9 @@ class EvalConfig:
             after the other). Every episode's scene and sampling noise come from its seed alone,
             so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
+        guidance_interval: override the noise levels guidance applies to, "low,high" as
+            t / (T - 1) of a denoising step's timestep (e.g. 0.9,1.0: the first step only with
+            linspace spacing; the checkpoint's default: 0,1, every step).
         timestep_spacing: override which training steps DDIM sampling visits ("linspace", the
             default of new checkpoints; "trailing"; "leading", diffusers' default).
         inference: how the specialist samples: "auto" (default: the ONNX graph on a CPU with
@@ -69,6 +72,7 @@ class EvalConfig:
     video_camera: str | None = None
     num_envs: int = 1
     guidance_scale: float | None = None
+    guidance_interval: tuple[float, float] | None = None
     timestep_spacing: str | None = None
     inference: str = "auto"
     replan_every: int | None = None
@@ -94,6 +98,13 @@ class EvalConfig:
         need(self.max_steps is None or self.max_steps > 0, "max_steps", "> 0")
         need(self.guidance_scale is None or (math.isfinite(self.guidance_scale) and self.guidance_scale >= 0),
              "guidance_scale", "a finite number >= 0")
+        if isinstance(self.guidance_interval, list):  # as JSON stores it
+            self.guidance_interval = tuple(self.guidance_interval)
+        gi = self.guidance_interval
+        need(gi is None or (isinstance(gi, tuple) and len(gi) == 2
+                            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1 for v in gi)
+                            and gi[0] <= gi[1]),
+             "guidance_interval", "two numbers low,high with 0 <= low <= high <= 1")
         from ..specialist.configuration import TIMESTEP_SPACINGS
         from ..specialist.diffusion import INFERENCE_MODES
 
@@ -147,8 +158,12 @@ def run_eval(cfg: EvalConfig) -> dict:
         specialist.inference = cfg.inference
         if cfg.timestep_spacing is not None:
             specialist.set_timestep_spacing(cfg.timestep_spacing)
-    elif cfg.inference != "auto" or cfg.timestep_spacing is not None:
-        flag = f"--inference {cfg.inference}" if cfg.inference != "auto" else f"--timestep-spacing {cfg.timestep_spacing}"
+        if cfg.guidance_interval is not None:
+            specialist.set_guidance_interval(*cfg.guidance_interval)
+    elif cfg.inference != "auto" or cfg.timestep_spacing is not None or cfg.guidance_interval is not None:
+        flag = (f"--inference {cfg.inference}" if cfg.inference != "auto"
+                else f"--timestep-spacing {cfg.timestep_spacing}" if cfg.timestep_spacing is not None
+                else "--guidance-interval")
         raise ValueError(f"{flag}: a {policy.kind} policy has no specialist to sample")
     if cfg.replan_every is not None:
         if policy.kind != "generalist":
@@ -172,6 +187,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     extra = {"instructions": cfg.instructions, "inference": cfg.inference}
     if cfg.timestep_spacing is not None:
         extra["timestep_spacing"] = cfg.timestep_spacing
+    if cfg.guidance_interval is not None:
+        extra["guidance_interval"] = list(cfg.guidance_interval)
     info = evaluate(
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
         seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,

@@ -8,7 +8,7 @@ Layout (TOML; YAML has the same keys)::
     [eval]         episodes, seed_start, max_steps, instructions, videos, runtime, control_hz
     [bench]        enabled, generalist, preset, seconds, ...
     [pretrain]     tasks, episodes, seed_start, max_episode_steps
-    [[policy]]     name, kind, generalist, ablates, label, sizes, guidance_scale, timestep_spacing,
+    [[policy]]     name, kind, generalist, ablates, label, sizes, guidance_scale, guidance_interval, timestep_spacing,
                    staleness_limit, evaluate, train = {...}, pretrain = {...}
 
 See `experiments/claims_metaworld.toml` for a full example.
@@ -294,6 +294,8 @@ class PolicySpec:
         sizes: data sizes to train it at (None: every size of [data]; each must be one of them).
         guidance_scale: evaluation-time classifier-free guidance scale (None: the checkpoint's);
             policies differing only in it share their training.
+        guidance_interval: evaluation-time [low, high] noise levels guidance applies to
+            (`SpecialistConfig.guidance_interval`; None: the checkpoint's); it shares the training.
         timestep_spacing: evaluation-time DDIM spacing, "linspace", "trailing" or "leading" (None:
             the checkpoint's); like guidance_scale, it shares the training.
         staleness_limit: dual: evaluation-time ticks after which a stale generalist makes the robot
@@ -318,6 +320,7 @@ class PolicySpec:
     label: str | None = None
     sizes: list[int] | None = None
     guidance_scale: float | None = None
+    guidance_interval: list[float] | None = None
     timestep_spacing: str | None = None
     staleness_limit: int | None = None
     evaluate: bool = True
@@ -340,6 +343,10 @@ class PolicySpec:
             _fail(w, "guidance_scale", "a number >= 0 (1: no guidance)", self.guidance_scale)
         if self.kind == "generalist" and self.guidance_scale is not None:
             _fail(w, "guidance_scale", "absent for a generalist policy (it has no guidance)", self.guidance_scale)
+        gi = self.guidance_interval
+        if gi is not None and (self.kind == "generalist" or not isinstance(gi, (list, tuple)) or len(gi) != 2
+                               or not all(_is_num(v) and 0 <= v <= 1 for v in gi) or gi[0] > gi[1]):
+            _fail(w, "guidance_interval", "[low, high] with 0 <= low <= high <= 1, for a specialist or dual policy", gi)
         from ..specialist.configuration import TIMESTEP_SPACINGS
 
         if self.timestep_spacing is not None and (self.kind == "generalist"

@@ -270,6 +270,8 @@ class Plan:
         # evaluation-time overrides, set only when given: the other evaluations keep their hashes
         if p.timestep_spacing is not None:
             params["timestep_spacing"] = p.timestep_spacing
+        if p.guidance_interval is not None:
+            params["guidance_interval"] = [float(v) for v in p.guidance_interval]
         if p.staleness_limit is not None:
             params["staleness_limit"] = p.staleness_limit
         if e.opposite and spec != e.instructions[0]:

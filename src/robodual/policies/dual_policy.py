@@ -77,6 +77,9 @@ class DualPolicy:
     def set_timestep_spacing(self, spacing: str) -> None:
         self.specialist.set_timestep_spacing(spacing)
 
+    def set_guidance_interval(self, low: float, high: float) -> None:
+        self.specialist.set_guidance_interval(low, high)
+
     @property
     def image_size(self) -> int:
         return self.specialist.image_size

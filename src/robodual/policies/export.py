@@ -270,6 +270,7 @@ def export_policy(
             "generalist_fingerprint": pcfg.generalist_fingerprint,
             "latency_max": pcfg.latency_max,
             "guidance_scale": float(cfg.guidance_scale),
+            "guidance_interval": list(cfg.guidance_interval),
             "guided_conditions": list(cfg.guided_conditions),
             "num_inference_steps": cfg.num_inference_steps,
             "noise_scheduler_type": cfg.noise_scheduler_type,

@@ -222,6 +222,17 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
             raise ValueError(f"guidance_scale must be a finite number >= 0, got {scale}")
         self.config.specialist.guidance_scale = scale
 
+    def set_guidance_interval(self, low: float, high: float) -> None:
+        """The noise levels guidance applies to (`SpecialistConfig.guidance_interval`, t / (T - 1)
+        of a step's timestep; (0, 1): every step, the paper's). A deploy-time choice."""
+        spec = self.config.specialist
+        before, spec.guidance_interval = spec.guidance_interval, (low, high)
+        try:
+            spec.validate()
+        except ValueError:
+            spec.guidance_interval = before  # a refused value leaves the policy as it was
+            raise
+
     def set_timestep_spacing(self, spacing: str) -> None:
         """Which of the training steps sampling visits (`SpecialistConfig.timestep_spacing`):
         "linspace" (default: from the last training step down to 0), "trailing" (from the last

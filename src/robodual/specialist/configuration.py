@@ -250,6 +250,15 @@ class SpecialistConfig:
             than the shifted window.
         guidance_scale: classifier-free guidance scale w_g (1 disables guidance). Paper: 3
             (appendix A).
+        guidance_interval: (low, high): the denoising steps guidance applies to, by noise level,
+            as t / (num_train_timesteps - 1) of the step's timestep t (1 = pure noise, 0 = the
+            clean sample); the other steps use the conditional branch alone. Not in the paper,
+            which guides every step: (0.0, 1.0). Guidance over a limited interval of noise levels
+            is Kynkaanniemi et al. (2024); here a step with t/(T-1) in [low, high] is guided. With
+            linspace's [99, 74, 50, 25, 0], (0.9, 1.0) guides the first (noisiest) step only.
+            Sample prediction's last step at t = 0 returns its guided clean-sample estimate
+            unchanged, so guiding it puts the whole extrapolation on the executed chunk
+            (README, "Why scale 3 hurts"). Configs saved without this field load as (0.0, 1.0).
         guided_conditions: the conditions replaced by their null in the unconditional branch,
             entries of GUIDABLE. Paper: generalist latents and proprio (appendix A).
         aggregation_m: temporal aggregation weights w_i = exp(-m i), w_0 for the oldest
@@ -286,6 +295,7 @@ class SpecialistConfig:
     latents_drop_prob: float = 0.0
     generalist_actions_drop_prob: float = 0.1
     guidance_scale: float = 3.0
+    guidance_interval: tuple[float, float] = (0.0, 1.0)
     guided_conditions: tuple[str, ...] = ("proprio", "latents")
     aggregation_m: float = 0.1
     lr: float = 1e-4
@@ -296,6 +306,8 @@ class SpecialistConfig:
         if isinstance(self.guided_conditions, list):  # as JSON stores it
             self.guided_conditions = tuple(self.guided_conditions)
         self.betas = tuple(self.betas)
+        if isinstance(self.guidance_interval, list):  # as JSON stores it
+            self.guidance_interval = tuple(self.guidance_interval)
         self.validate()
 
     def validate(self) -> None:
@@ -333,6 +345,11 @@ class SpecialistConfig:
         g = self.guidance_scale
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g < 0:
             _fail(owner, "guidance_scale", "a number >= 0 (1 = no guidance)", g)
+        gi = self.guidance_interval
+        if not (isinstance(gi, tuple) and len(gi) == 2
+                and all(not isinstance(v, bool) and isinstance(v, (int, float)) and 0 <= v <= 1 for v in gi)
+                and gi[0] <= gi[1]):
+            _fail(owner, "guidance_interval", "two numbers (low, high) with 0 <= low <= high <= 1", gi)
         if not isinstance(self.guided_conditions, tuple):
             _fail(owner, "guided_conditions", f"a tuple of entries of {GUIDABLE}", self.guided_conditions)
         for c in self.guided_conditions:
@@ -352,6 +369,7 @@ class SpecialistConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["guided_conditions"] = list(self.guided_conditions)
+        d["guidance_interval"] = list(self.guidance_interval)
         return d
 
     @classmethod

@@ -27,7 +27,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 from ..records import SpecialistCondition
 from . import graph_runtime as _graph
 from . import inference as _inference
-from .guidance import encode_branches, guidance_drop, guided  # noqa: F401  (guidance_drop: part of this API)
+from .guidance import combine, encode_branches, guidance_drop, guided, guided_steps  # noqa: F401  (guidance_drop, guided: part of this API)
 from .configuration import GUIDABLE, SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
@@ -248,10 +248,11 @@ def _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_st
     if fast:  # DDIM through specialist/inference.py
         ddim = _inference.DDIMSteps(scheduler, steps, device=device)
         run = _inference.FastDenoiser(model, enc, ddim.timesteps, repeats)
+        on = guided_steps(cfg, ddim.timesteps)
         for i in range(len(ddim)):
             out = run(i, x)
             if use_cfg:
-                out = guided(*out.chunk(2), scale)
+                out = combine(out, scale, on[i])
             x = ddim.step(i, out, x, generator)
         return x
     # eager: the plain module code and the scheduler's own step, as in a diffusers pipeline
@@ -259,12 +260,13 @@ def _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_st
     sigma0 = scheduler.init_noise_sigma
     if not (isinstance(sigma0, (int, float)) and sigma0 == 1):
         x = x * sigma0
-    for t in scheduler.timesteps:
+    on = guided_steps(cfg, scheduler.timesteps)
+    for i, t in enumerate(scheduler.timesteps):
         inp = torch.cat([x] * repeats) if repeats > 1 else x
         inp = scheduler.scale_model_input(inp, t)
         out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
         if use_cfg:
-            out = guided(*out.chunk(2), scale)
+            out = combine(out, scale, on[i])
         x = scheduler.step(out, t, x, generator=generator).prev_sample
     return x
 

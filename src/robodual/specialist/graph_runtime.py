@@ -10,7 +10,7 @@ of a control step's time on a CPU (`bench specialist --inference ort` against `f
 onnxruntime is installed) exports the graph on first use and keeps an ONNX Runtime session per
 input signature on the model object:
 
-* the signature is the batch size, each input's shape, the guidance scale, the scheduler's
+* the signature is the batch size, each input's shape, the guidance scale and interval, the scheduler's
   config and step count and the torch thread count; latent sequences are padded with masked
   tokens to the next power of two (>= 8), so instructions of different lengths share a graph;
 * every session remembers the weights it was exported from (each parameter's and buffer's
@@ -41,7 +41,7 @@ from torch import nn
 from ..records import SpecialistCondition
 from . import inference as _inference
 from .configuration import SpecialistConfig, scheduler_class_name
-from .guidance import encode_branches, guided
+from .guidance import combine, encode_branches, guided_steps
 
 OPSET = 18
 #: Sessions kept per model (least recently used dropped first).
@@ -70,6 +70,8 @@ class ControlStep(nn.Module):
         self.guidance_scale = float(cfg.guidance_scale if guidance_scale is None else guidance_scale)
         # the same coefficients `sample` uses (DDIMSteps is bitwise diffusers' DDIM step)
         self.ddim = _inference.DDIMSteps(scheduler, num_inference_steps or cfg.num_inference_steps)
+        # which steps are guided: fixed per graph (and part of its key), decided before tracing
+        self.guided_steps = guided_steps(cfg, self.ddim.timesteps.tolist())
 
     @property
     def input_names(self) -> list[str]:
@@ -94,7 +96,7 @@ class ControlStep(nn.Module):
         for i in range(len(self.ddim)):
             out = run(i, x)
             if use_cfg:
-                out = guided(*out.chunk(2), self.guidance_scale)
+                out = combine(out, self.guidance_scale, self.guided_steps[i])
             x = self.ddim.step(i, out, x)
         return x
 
@@ -275,7 +277,8 @@ def sample_graph(model: nn.Module, scheduler, cond: SpecialistCondition, x: torc
     flags, inputs = _feeds(model, cond, x)
     threads = torch.get_num_threads()
     key = (tuple((tuple(t.shape), str(t.dtype)) for t in inputs), flags["latents"], flags["generalist_actions"],
-           float(guidance_scale), int(num_inference_steps), _scheduler_key(scheduler), threads)
+           float(guidance_scale), tuple(cfg.guidance_interval), int(num_inference_steps), _scheduler_key(scheduler),
+           threads)
     graphs = _graphs(model)
     version = weights_version(model)
     with graphs.lock:

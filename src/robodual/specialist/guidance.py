@@ -27,6 +27,22 @@ def guided(cond_out: torch.Tensor, uncond_out: torch.Tensor, scale: float) -> to
     return uncond_out + scale * (cond_out - uncond_out)
 
 
+def guided_steps(cfg: SpecialistConfig, timesteps) -> list[bool]:
+    """For each sampling step (its timestep t), whether guidance applies: t / (T - 1) inside
+    `cfg.guidance_interval` (T = num_train_timesteps); the other steps take the conditional
+    branch alone."""
+    low, high = cfg.guidance_interval
+    top = max(1, cfg.num_train_timesteps - 1)
+    return [low <= float(t) / top <= high for t in timesteps]
+
+
+def combine(out: torch.Tensor, scale: float, guide: bool) -> torch.Tensor:
+    """The step's output from the stacked branches (conditional rows first): guided, or the
+    conditional rows alone on a step outside the guidance interval."""
+    cond_out, uncond_out = out.chunk(2)
+    return guided(cond_out, uncond_out, scale) if guide else cond_out
+
+
 def uses_guidance(cfg: SpecialistConfig, scale: float) -> bool:
     """Whether sampling at `scale` runs the unconditional branch (scale 1 is the conditional model)."""
     return scale != 1.0 and len(cfg.guided_conditions) > 0
