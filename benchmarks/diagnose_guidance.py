@@ -22,7 +22,10 @@ the script reports, per task and scale:
 
 Usage:
     python benchmarks/diagnose_guidance.py --policy RUN --dataset HELDOUT [--scales 0,1,2,3]
-        [--max-frames-per-task 400] [--timestep-spacing leading] [--threads 1] [--out FILE.json]
+        [--max-frames-per-task 400] [--timestep-spacing leading] [--guidance-interval 0.9,1]
+        [--threads 1] [--out FILE.json]
+``--guidance-interval`` guides only the denoising steps whose noise level t / (T - 1) lies in it
+(`SpecialistConfig.guidance_interval`; the others take the conditional branch), at every scale.
 Prints JSON.
 """
 
@@ -47,6 +50,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--timestep-spacing", default=None, choices=["trailing", "leading", "linspace"],
                     help="sample with this DDIM spacing instead of the checkpoint's")
+    ap.add_argument("--guidance-interval", default=None, metavar="LOW,HIGH",
+                    help="guide only the steps with t / (T - 1) in [LOW, HIGH] (default: the checkpoint's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
@@ -65,6 +70,12 @@ def main(argv: list[str] | None = None) -> dict:
     policy = loaded.specialist if dual else loaded  # the specialist samples; a dual's generalist conditions it
     if args.timestep_spacing:
         policy.set_timestep_spacing(args.timestep_spacing)
+    if args.guidance_interval:
+        try:
+            low, high = (float(v) for v in args.guidance_interval.split(","))
+            policy.set_guidance_interval(low, high)
+        except ValueError as e:
+            sys.exit(f"diagnose_guidance: --guidance-interval: {e}")
     spec = policy.config.specialist
     image_keys = list(loaded.image_keys)
     scales = [float(s) for s in args.scales.split(",")]
@@ -137,6 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "policy": str(args.policy), "kind": loaded.kind, "dataset": str(args.dataset), "scales": scales,
         "guided_conditions": list(spec.guided_conditions), "timestep_spacing": spec.timestep_spacing,
+        "guidance_interval": list(spec.guidance_interval),
         "clip_sample": spec.clip_sample, "frames_per_task": args.max_frames_per_task,
         "per_task": {
             t: {
