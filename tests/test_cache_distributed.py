@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import traceback
 from pathlib import Path
 
@@ -44,6 +45,10 @@ def _worker(rank: int, world: int, init: str, gdir: str, ds: str, root: str) -> 
     finally:
         dist.destroy_process_group()
         Path(f"{root}/rank{rank}.json").write_text(json.dumps(report, default=str))
+    # Leave without the interpreter's teardown: gloo's threads can abort a process at exit
+    # ("terminate called without an active exception") after its report is written. Everything
+    # the test checks is in the report, and a rank that dies before writing it still fails it.
+    os._exit(0)
 
 
 def test_two_gloo_processes_write_the_single_process_cache(dual, tmp_path):
