@@ -418,16 +418,10 @@ def test_dual_runtimes_stay_independent_across_parallel_envs(dual):
     assert p.runtime.specialist is base.specialist  # the runtime is given back as it was
 
 
-def test_timestep_spacing_is_an_evaluation_time_override():
-    """--timestep-spacing leading re-builds the sampler's schedule ([80..0] instead of [99, 74, .., 0]),
-    changes the action, and is refused when it names no spacing."""
+def _fixed_action(policy):
+    """A function giving the policy's action on one fixed observation, from a fresh episode and seed."""
     import torch
 
-    from robodual.evaluation.config import EvalConfig
-
-    policy = _tiny_text_policy()
-    policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
-    assert policy.scheduler.timesteps.tolist() == [99, 74, 50, 25, 0]
     rng = np.random.default_rng(0)
     obs = {"observation.images.topview": rng.integers(0, 256, (16, 16, 3), dtype=np.uint8),
            "observation.state": np.zeros(4, np.float32)}
@@ -436,6 +430,19 @@ def test_timestep_spacing_is_an_evaluation_time_override():
         policy.reset()
         torch.manual_seed(0)
         return policy.select_action(obs, "open the drawer")
+
+    return act
+
+
+def test_timestep_spacing_is_an_evaluation_time_override():
+    """--timestep-spacing leading re-builds the sampler's schedule ([80..0] instead of [99, 74, .., 0]),
+    changes the action, and is refused when it names no spacing."""
+    from robodual.evaluation.config import EvalConfig
+
+    policy = _tiny_text_policy()
+    policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
+    assert policy.scheduler.timesteps.tolist() == [99, 74, 50, 25, 0]
+    act = _fixed_action(policy)
 
     before = act()
     policy.set_timestep_spacing("leading")
@@ -451,21 +458,12 @@ def test_timestep_spacing_is_an_evaluation_time_override():
 def test_guidance_interval_is_an_evaluation_time_override():
     """--guidance-interval changes a guided policy's action, a refused value leaves the policy as it
     was, and the flag parses "low,high"."""
-    import torch
-
     from robodual.cli.main import build_parser
     from robodual.evaluation.config import EvalConfig
 
     policy = _tiny_text_policy()
     policy.set_guidance_scale(3.0)
-    rng = np.random.default_rng(0)
-    obs = {"observation.images.topview": rng.integers(0, 256, (16, 16, 3), dtype=np.uint8),
-           "observation.state": np.zeros(4, np.float32)}
-
-    def act():
-        policy.reset()
-        torch.manual_seed(0)
-        return policy.select_action(obs, "open the drawer")
+    act = _fixed_action(policy)
 
     every = act()
     policy.set_guidance_interval(0.9, 1.0)
