@@ -100,12 +100,10 @@ class EvalConfig:
              "guidance_scale", "a finite number >= 0")
         if isinstance(self.guidance_interval, list):  # as JSON stores it
             self.guidance_interval = tuple(self.guidance_interval)
-        gi = self.guidance_interval
-        need(gi is None or (isinstance(gi, tuple) and len(gi) == 2
-                            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1 for v in gi)
-                            and gi[0] <= gi[1]),
+        from ..specialist.configuration import TIMESTEP_SPACINGS, valid_guidance_interval
+
+        need(self.guidance_interval is None or valid_guidance_interval(self.guidance_interval),
              "guidance_interval", "two numbers low,high with 0 <= low <= high <= 1")
-        from ..specialist.configuration import TIMESTEP_SPACINGS
         from ..specialist.diffusion import INFERENCE_MODES
 
         need(self.timestep_spacing is None or self.timestep_spacing in TIMESTEP_SPACINGS, "timestep_spacing",

@@ -343,11 +343,11 @@ class PolicySpec:
             _fail(w, "guidance_scale", "a number >= 0 (1: no guidance)", self.guidance_scale)
         if self.kind == "generalist" and self.guidance_scale is not None:
             _fail(w, "guidance_scale", "absent for a generalist policy (it has no guidance)", self.guidance_scale)
+        from ..specialist.configuration import TIMESTEP_SPACINGS, valid_guidance_interval
+
         gi = self.guidance_interval
-        if gi is not None and (self.kind == "generalist" or not isinstance(gi, (list, tuple)) or len(gi) != 2
-                               or not all(_is_num(v) and 0 <= v <= 1 for v in gi) or gi[0] > gi[1]):
+        if gi is not None and (self.kind == "generalist" or not valid_guidance_interval(gi)):
             _fail(w, "guidance_interval", "[low, high] with 0 <= low <= high <= 1, for a specialist or dual policy", gi)
-        from ..specialist.configuration import TIMESTEP_SPACINGS
 
         if self.timestep_spacing is not None and (self.kind == "generalist"
                                                   or self.timestep_spacing not in TIMESTEP_SPACINGS):

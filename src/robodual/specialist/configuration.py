@@ -86,6 +86,13 @@ def _fail(owner: str, name: str, expected: str, value: Any) -> None:
     raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
 
 
+def valid_guidance_interval(v: Any) -> bool:
+    """Whether v is a `guidance_interval`: two numbers (low, high), 0 <= low <= high <= 1."""
+    return (isinstance(v, (tuple, list)) and len(v) == 2
+            and all(not isinstance(x, bool) and isinstance(x, (int, float)) and 0 <= x <= 1 for x in v)
+            and v[0] <= v[1])
+
+
 def _positive_int(owner: str, obj: Any, *names: str) -> None:
     for name in names:
         v = getattr(obj, name)
@@ -346,9 +353,7 @@ class SpecialistConfig:
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g < 0:
             _fail(owner, "guidance_scale", "a number >= 0 (1 = no guidance)", g)
         gi = self.guidance_interval
-        if not (isinstance(gi, tuple) and len(gi) == 2
-                and all(not isinstance(v, bool) and isinstance(v, (int, float)) and 0 <= v <= 1 for v in gi)
-                and gi[0] <= gi[1]):
+        if not (isinstance(gi, tuple) and valid_guidance_interval(gi)):
             _fail(owner, "guidance_interval", "two numbers (low, high) with 0 <= low <= high <= 1", gi)
         if not isinstance(self.guided_conditions, tuple):
             _fail(owner, "guided_conditions", f"a tuple of entries of {GUIDABLE}", self.guided_conditions)
