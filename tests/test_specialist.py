@@ -154,14 +154,14 @@ def test_guidance_interval_guides_only_the_steps_inside_it(spacing):
     """guidance_interval picks steps by noise level t / (T - 1): (0.75, 1) is the first step of
     linspace's [99, 74, 50, 25, 0] (and of leading's [80, 60, ..]); (0, 1) is every step (the paper);
     an interval no step falls in is the conditional model; fast and eager paths agree."""
-    cfg = tiny_cfg(timestep_spacing=spacing)
+    cfg = tiny_cfg(timestep_spacing=spacing, guidance_interval=(0.0, 1.0))
     model = SpecialistModel(cfg).eval()
     randomize(model)
     sched = make_scheduler(cfg)
     cond = make_cond()
     noise = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1))
     sched.set_timesteps(cfg.num_inference_steps)
-    assert diffusion.guided_steps(cfg, sched.timesteps) == [True] * 5  # the default: every step
+    assert diffusion.guided_steps(cfg, sched.timesteps) == [True] * 5  # the paper's: every step
     every = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="eager")
     torch.testing.assert_close(every, _manual_guided_loop(model, sched, cond, noise, 3.0, range(5)), rtol=0, atol=1e-4)
     model.cfg.guidance_interval = (0.75, 1.0)
@@ -178,6 +178,22 @@ def test_guidance_interval_guides_only_the_steps_inside_it(spacing):
     assert not any(diffusion.guided_steps(cfg, sched.timesteps))
     none = sample(model, sched, cond, guidance_scale=3.0, noise=noise, inference="fast")
     torch.testing.assert_close(none, unguided, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("spacing", ["linspace", "trailing", "leading"])
+def test_default_guidance_interval_guides_the_first_step_only(spacing):
+    """The default (0.8, 1) guides the first of the paper's 5 steps with every spacing (linspace
+    [99, 74, ..], trailing [99, 79, ..], leading [80, 60, ..]); the paper preset every step."""
+    cfg = tiny_cfg(timestep_spacing=spacing)
+    assert cfg.guidance_interval == (0.8, 1.0)
+    sched = make_scheduler(cfg)
+    sched.set_timesteps(cfg.num_inference_steps)
+    assert diffusion.guided_steps(cfg, sched.timesteps) == [True, False, False, False, False]
+    sched.set_timesteps(10)  # more steps: those at the same noise levels
+    guided = diffusion.guided_steps(cfg, sched.timesteps)
+    assert guided[0] and not any(guided[3:])
+    assert paper().guidance_interval == (0.0, 1.0)
+    assert paper(guidance_interval=(0.8, 1.0)).guidance_interval == (0.8, 1.0)
 
 
 def test_guidance_interval_is_validated_and_saved():

@@ -38,8 +38,8 @@ class EvalConfig:
             so any num_envs gives the same episodes as 1, up to float rounding of the batch.
         guidance_scale: override the policy's classifier-free guidance scale.
         guidance_interval: override the noise levels guidance applies to, "low,high" as
-            t / (T - 1) of a denoising step's timestep (e.g. 0.9,1.0: the first step only with
-            linspace spacing; the checkpoint's default: 0,1, every step).
+            t / (T - 1) of a denoising step's timestep (e.g. 0,1: every step, the paper's;
+            0.8,1: the first of 5 steps, the default of new checkpoints).
         timestep_spacing: override which training steps DDIM sampling visits ("linspace", the
             default of new checkpoints; "trailing"; "leading", diffusers' default).
         inference: how the specialist samples: "auto" (default: the ONNX graph on a CPU with

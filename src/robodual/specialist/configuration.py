@@ -86,6 +86,10 @@ def _fail(owner: str, name: str, expected: str, value: Any) -> None:
     raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
 
 
+#: The interval of a config saved before `guidance_interval` existed, and the paper's: every step.
+LEGACY_GUIDANCE_INTERVAL = (0.0, 1.0)
+
+
 def valid_guidance_interval(v: Any) -> bool:
     """Whether v is a `guidance_interval`: two numbers (low, high), 0 <= low <= high <= 1."""
     return (isinstance(v, (tuple, list)) and len(v) == 2
@@ -259,13 +263,16 @@ class SpecialistConfig:
             (appendix A).
         guidance_interval: (low, high): the denoising steps guidance applies to, by noise level,
             as t / (num_train_timesteps - 1) of the step's timestep t (1 = pure noise, 0 = the
-            clean sample); the other steps use the conditional branch alone. Not in the paper,
-            which guides every step: (0.0, 1.0). Guidance over a limited interval of noise levels
-            is Kynkaanniemi et al. (2024); here a step with t/(T-1) in [low, high] is guided. With
-            linspace's [99, 74, 50, 25, 0], (0.9, 1.0) guides the first (noisiest) step only.
-            Sample prediction's last step at t = 0 returns its guided clean-sample estimate
-            unchanged, so guiding it puts the whole extrapolation on the executed chunk
-            (README, "Why scale 3 hurts"). Configs saved without this field load as (0.0, 1.0).
+            clean sample); the other steps use the conditional branch alone. Guidance over a
+            limited interval of noise levels is Kynkaanniemi et al. (2024); here a step with
+            t/(T-1) in [low, high] is guided. Default (0.8, 1.0): at the paper's 5 steps, the
+            first (noisiest) step only, with every spacing (linspace's [99, 74, 50, 25, 0],
+            trailing's [99, 79, ..], leading's [80, 60, ..]). Sample prediction's last step at
+            t = 0 returns its guided clean-sample estimate unchanged, so guiding it puts the whole
+            extrapolation on the executed chunk; guiding the first step only keeps scale 1's
+            success where every step loses it (README, "Guidance on some denoising steps only").
+            The paper guides every step: (0.0, 1.0), the `paper()` preset's. Configs saved without
+            this field were sampled that way and load as (0.0, 1.0).
         guided_conditions: the conditions replaced by their null in the unconditional branch,
             entries of GUIDABLE. Paper: generalist latents and proprio (appendix A).
         aggregation_m: temporal aggregation weights w_i = exp(-m i), w_0 for the oldest
@@ -302,7 +309,7 @@ class SpecialistConfig:
     latents_drop_prob: float = 0.0
     generalist_actions_drop_prob: float = 0.1
     guidance_scale: float = 3.0
-    guidance_interval: tuple[float, float] = (0.0, 1.0)
+    guidance_interval: tuple[float, float] = (0.8, 1.0)
     guided_conditions: tuple[str, ...] = ("proprio", "latents")
     aggregation_m: float = 0.1
     lr: float = 1e-4
@@ -383,7 +390,8 @@ class SpecialistConfig:
         `noise_scheduler_type` existed loads as DDIM; one without `uncond_prob` gets the current
         drop scheme), except `timestep_spacing`: a config saved without it loads with the
         spacing its checkpoint was sampled with, the scheduler's own default ("leading" for
-        DDIM), not the current default "linspace". Unknown fields are an error naming them."""
+        DDIM), not the current default "linspace", and `guidance_interval`: one saved without it
+        guided every step, (0.0, 1.0). Unknown fields are an error naming them."""
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -391,6 +399,7 @@ class SpecialistConfig:
         d = dict(d)
         if "timestep_spacing" not in d:
             d["timestep_spacing"] = legacy_timestep_spacing(d.get("noise_scheduler_type", "DDIM"))
+        d.setdefault("guidance_interval", LEGACY_GUIDANCE_INTERVAL)
         sensor_fields = {f.name for f in fields(SensorConfig)}
         sensors = []
         for s in d.pop("sensors", []):
@@ -402,9 +411,10 @@ class SpecialistConfig:
 
 
 def paper(sensor_names: list[str] | None = None, **overrides: Any) -> SpecialistConfig:
-    """Exactly Table 5: DiT 6x8x256 (MLP 4, k_s 8), ViT 6x8x256 patch 16 at 224 px, resampler 1 layer 8 tokens."""
+    """Exactly Table 5: DiT 6x8x256 (MLP 4, k_s 8), ViT 6x8x256 patch 16 at 224 px, resampler 1
+    layer 8 tokens; guidance on every denoising step, as the paper samples."""
     sensors = [SensorConfig(name=n) for n in (sensor_names or ["observation.images.rgb"])]
-    return _build(dict(sensors=sensors), overrides)
+    return _build(dict(sensors=sensors, guidance_interval=LEGACY_GUIDANCE_INTERVAL), overrides)
 
 
 def cpu(sensor_names: list[str] | None = None, image_size: int = 64, **overrides: Any) -> SpecialistConfig:
