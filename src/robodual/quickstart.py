@@ -27,8 +27,8 @@ class QuickstartPlan:
     batch_size: int = 64
     lr: float = 3e-4  # the paper's 1e-4 is for long GPU runs; a short CPU run learns faster at 3e-4
     # Measured on this plan (3000 steps, 10 unseen seeds per task): scale 1 (no guidance) 82.5%,
-    # the paper's scale 3 60%. Without a generalist the guided conditions are only the
-    # instruction and proprio, and extrapolating away from them hurts.
+    # the paper's scale 3 on every denoising step 60%. Scale 3 on the first step only (the
+    # default guidance_interval) is level with scale 1 (README); the figure is scale 1's.
     guidance_scale: float = 1.0
     eval_episodes: int = 10
     eval_max_steps: int = 300
