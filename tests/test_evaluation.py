@@ -465,6 +465,9 @@ def test_guidance_interval_is_an_evaluation_time_override():
     policy.set_guidance_scale(3.0)
     act = _fixed_action(policy)
 
+    first = act()  # the default interval: the first step only
+    policy.set_guidance_interval(0.0, 1.0)
+    assert not np.allclose(first, act())  # every step
     every = act()
     policy.set_guidance_interval(0.9, 1.0)
     assert policy.config.specialist.guidance_interval == (0.9, 1.0)

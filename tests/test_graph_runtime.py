@@ -58,7 +58,7 @@ def test_ort_matches_eager_with_and_without_guidance(scale):
 def test_guidance_interval_is_in_the_graph_and_its_key():
     """A graph guides the steps the config's interval selects, as eager does, and a changed interval
     gets a graph of its own (not the cached one of the old interval)."""
-    model = model_of()
+    model = model_of(guidance_interval=(0.0, 1.0))  # every step, the paper's
     cond = make_cond(B=2, L=5)
     ref_all, got_all = both(model, cond, 3.0)
     model.cfg.guidance_interval = (0.75, 1.0)  # the first of [99, 74, 50, 25, 0] only
