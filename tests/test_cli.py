@@ -46,11 +46,28 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys, monkeypatc
 
 
 def test_quickstart_fast_smoke(tmp_path):
+    """The default quickstart is the dual pipeline: generalist, cache, dual specialist, dual eval."""
     out = tmp_path / "qs"
     assert main(["quickstart", "--fast", "--out", str(out)]) == 0
     summary = json.loads((out / "quickstart_summary.json").read_text())
+    assert summary["policy_kind"] == "dual"
     assert set(summary["per_task_pc_success"]) == {"handle-press"}
-    assert (out / "eval" / "eval_info.json").is_file()
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    assert "runtime" in info  # evaluated through the dual runtime, which reports its timing
+    assert (out / "cache" / "cache_info.json").is_file()
+    tc = json.loads((out / "specialist" / "train_config.json").read_text())
+    assert tc["generalist"] == str(out / "generalist") and tc["cache"] == str(out / "cache")
+    assert set(summary["times_s"]) >= {"train_generalist_s", "cache_s", "train_specialist_s", "eval_s"}
+
+
+def test_quickstart_specialist_only_fast_smoke(tmp_path):
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--fast", "--specialist-only", "--out", str(out)]) == 0
+    summary = json.loads((out / "quickstart_summary.json").read_text())
+    assert summary["policy_kind"] == "specialist"
+    assert not (out / "generalist").exists() and not (out / "cache").exists()
+    tc = json.loads((out / "specialist" / "train_config.json").read_text())
+    assert tc["generalist"] is None and tc["text_pooling"] == "tokens" and tc["overrides"] == {"guidance_scale": 1.0}
 
 
 def test_generalist_train_eval_cache_bench(tmp_path, capsys):

@@ -1,20 +1,25 @@
-"""`robodual quickstart`: the whole specialist pipeline on an embedded default, on a CPU.
+"""`robodual quickstart`: the whole dual-system pipeline on an embedded default, on a CPU.
 
-Collects scripted Meta-World demonstrations, trains the `cpu` preset specialist on them and
-evaluates it on seeds the demonstrations never used. Chosen to finish in well under 30 minutes
-on two CPU cores; the README states what it reaches.
+Collects scripted Meta-World demonstrations, trains the tiny VLA generalist on them, caches its
+outputs on every training frame, trains the `cpu` preset specialist conditioned on them
+(latency-aware), and evaluates the dual policy, the generalist running asynchronously on simulated
+time, on seeds the demonstrations never used. About an hour on two CPU cores; `specialist_only`
+(`--specialist-only`) skips the generalist and takes about half. The README states what each
+reaches.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 
 @dataclass
 class QuickstartPlan:
+    """What the quickstart runs. Each stage resumes where a killed run stopped."""
+
     # Tasks whose goal is an object the camera sees clearly (no few-pixel goal markers).
     tasks: list[str] = field(
         default_factory=lambda: ["drawer-open", "drawer-close", "button-press-topdown", "handle-press"]
@@ -23,72 +28,126 @@ class QuickstartPlan:
     cameras: list[str] = field(default_factory=lambda: ["topview"])
     image_size: int = 64
     episodes: int = 30
+    # the dual system (the generalist, its cache, a specialist conditioned on it) or the specialist alone
+    dual: bool = True
+    # the tiny VLA generalist
+    generalist_steps: int = 3000
+    generalist_batch_size: int = 64
+    generalist_lr: float = 1e-3
+    cache_batch_size: int = 32
+    # the specialist
     steps: int = 3000
     batch_size: int = 64
     lr: float = 3e-4  # the paper's 1e-4 is for long GPU runs; a short CPU run learns faster at 3e-4
-    # Measured on this plan (3000 steps, 10 unseen seeds per task): scale 1 (no guidance) 82.5%,
-    # the paper's scale 3 on every denoising step 60%. Scale 3 on the first step only (the
-    # default guidance_interval) is level with scale 1 (README); the figure is scale 1's.
-    guidance_scale: float = 1.0
-    eval_episodes: int = 10
+    # None: the checkpoint's default, the paper's scale 3 on the first denoising step only
+    guidance_scale: float | None = None
+    # specialist only: one instruction string per task and the text encoder's token states, the
+    # settings its figure was measured with (the trainer's defaults did no better: README). The dual
+    # specialist trains with the defaults (instruction augmentation; its latents are the generalist's).
+    instruction_augmentation: bool = True
+    text_pooling: str | None = None
+    eval_episodes: int = 20
     eval_max_steps: int = 300
+    eval_num_envs: int = 4  # how the evaluation runs, not what it measures
 
 
-FAST = QuickstartPlan(tasks=["handle-press"], episodes=2, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30)
+DUAL = QuickstartPlan()
+# Measured on this plan with guidance 1 (README); scale 3 on every step, the paper's, did worse.
+SPECIALIST_ONLY = QuickstartPlan(dual=False, guidance_scale=1.0, instruction_augmentation=False, text_pooling="tokens")
 
 
-def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False) -> dict:
+def _fast(plan: QuickstartPlan) -> QuickstartPlan:
+    """A tiny smoke-test version of `plan` (minutes, no learning expected)."""
+    return replace(plan, tasks=["handle-press"], episodes=2, generalist_steps=20, generalist_batch_size=8,
+                   cache_batch_size=8, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30, eval_num_envs=1)
+
+
+def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False,
+                   specialist_only: bool = False) -> dict:
     import torch
 
     from .envs.collect import collect
-    from .evaluation.rollout import evaluate
-    from .policies import from_pretrained
-    from .training.config import SpecialistTrainConfig
+    from .evaluation.config import EvalConfig, run_eval
+    from .generalist.fingerprint import generalist_fingerprint
+    from .policies.generalist_policy import GeneralistPolicy
+    from .training.cache_generalist import cache_generalist
+    from .training.config import GeneralistTrainConfig, SpecialistTrainConfig
+    from .training.train_generalist import train_generalist
     from .training.train_specialist import train_specialist
 
     if threads:
         torch.set_num_threads(threads)
-    plan = FAST if fast else QuickstartPlan()
+    plan = SPECIALIST_ONLY if specialist_only else DUAL
+    if fast:
+        plan = _fast(plan)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    stages = 5 if plan.dual else 3
+    stage = iter(range(1, stages + 1))
     times: dict[str, float] = {}
     t0 = time.perf_counter()
 
+    def timed(name: str, t: float) -> None:
+        times[name] = time.perf_counter() - t
+
     data = out / "dataset"
-    print(f"[1/3] collecting {plan.episodes} expert episodes of {plan.tasks} -> {data}")
+    print(f"[{next(stage)}/{stages}] collecting {plan.episodes} expert episodes of {plan.tasks} -> {data}")
     collect("metaworld", plan.tasks, plan.episodes, image_size=plan.image_size, cameras=plan.cameras,
             out=data, resume=data.exists())
-    times["collect_s"] = time.perf_counter() - t0
+    timed("collect_s", t0)
+
+    extra: dict = {}
+    if plan.dual:
+        grun = out / "generalist"
+        print(f"[{next(stage)}/{stages}] training the tiny VLA generalist for {plan.generalist_steps} steps -> {grun}")
+        t = time.perf_counter()
+        gtc = GeneralistTrainConfig(dataset=str(data), out=str(grun), backend="tiny", steps=plan.generalist_steps,
+                                    batch_size=plan.generalist_batch_size, lr=plan.generalist_lr,
+                                    save_every=max(1, plan.generalist_steps // 6))
+        gpolicy = train_generalist(gtc, resume=(grun / "train_config.json").is_file())
+        timed("train_generalist_s", t)
+
+        cache = out / "cache"
+        print(f"[{next(stage)}/{stages}] caching the generalist's outputs on every training frame -> {cache}")
+        t = time.perf_counter()
+        generalist = GeneralistPolicy.from_pretrained(gpolicy).generalist
+        cache_generalist(generalist, generalist_fingerprint(gpolicy), data, cache, batch_size=plan.cache_batch_size,
+                         resume=True)
+        del generalist
+        timed("cache_s", t)
+        extra = {"generalist": str(grun), "cache": str(cache)}
 
     run = out / "specialist"
-    print(f"[2/3] training the cpu-preset specialist for {plan.steps} steps -> {run}")
-    t1 = time.perf_counter()
-    tc = SpecialistTrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps, batch_size=plan.batch_size,
-                                lr=plan.lr, save_every=max(1, plan.steps // 6),
-                                overrides={"guidance_scale": plan.guidance_scale},
-                                # the measured configuration (README): one instruction per task and
-                                # the text encoder's token states (the trainer's defaults, augmentation
-                                # and the sentence embedding, did no better on these tasks: README)
-                                instruction_augmentation=False, text_pooling="tokens")
-    train_specialist(tc, resume=(run / "train_config.json").exists())
-    times["train_s"] = time.perf_counter() - t1
+    what = "dual specialist, conditioned on the generalist," if plan.dual else "specialist"
+    print(f"[{next(stage)}/{stages}] training the cpu-preset {what} for {plan.steps} steps -> {run}")
+    t = time.perf_counter()
+    overrides = {} if plan.guidance_scale is None else {"guidance_scale": plan.guidance_scale}
+    tc = SpecialistTrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps,
+                               batch_size=plan.batch_size, lr=plan.lr, save_every=max(1, plan.steps // 6),
+                               overrides=overrides, instruction_augmentation=plan.instruction_augmentation,
+                               text_pooling=plan.text_pooling, **extra)
+    policy_dir = train_specialist(tc, resume=(run / "train_config.json").exists())
+    timed("train_specialist_s", t)
 
-    print(f"[3/3] evaluating on {plan.eval_episodes} unseen seeds per task")
-    t2 = time.perf_counter()
-    policy = from_pretrained(run)
-    info = evaluate(policy, env_name="metaworld", tasks=plan.tasks, episodes=plan.eval_episodes,
-                    out=out / "eval", max_steps=plan.eval_max_steps)
-    times["eval_s"] = time.perf_counter() - t2
-    times["total_s"] = time.perf_counter() - t0
+    kind = "the dual policy (simulated asynchronous runtime)" if plan.dual else "the specialist"
+    print(f"[{next(stage)}/{stages}] evaluating {kind} on {plan.eval_episodes} unseen seeds per task")
+    t = time.perf_counter()
+    info = run_eval(EvalConfig(policy=str(policy_dir), tasks=",".join(plan.tasks), out=str(out / "eval"),
+                               episodes=plan.eval_episodes, max_steps=plan.eval_max_steps,
+                               num_envs=plan.eval_num_envs, threads=threads))
+    timed("eval_s", t)
+    timed("total_s", t0)
 
     summary = {
+        "policy_kind": "dual" if plan.dual else "specialist",
         "per_task_pc_success": {t: v["pc_success"] for t, v in info["per_task"].items()},
         "per_task_ci95": {t: v["ci95"] for t, v in info["per_task"].items()},
         "overall_pc_success": info["overall"]["pc_success"],
+        "overall_ci95": info["overall"].get("ci95"),
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "plan": asdict(plan),
         "eval_info": str(out / "eval" / "eval_info.json"),
-        "policy": str(run),
+        "policy": str(policy_dir),
     }
     (out / "quickstart_summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))

@@ -185,7 +185,7 @@ def cmd_bench_generalist(a: argparse.Namespace) -> None:
 def cmd_quickstart(a: argparse.Namespace) -> None:
     from ..quickstart import run_quickstart
 
-    run_quickstart(a.out, threads=a.threads, fast=a.fast)
+    run_quickstart(a.out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only)
 
 
 def cmd_export(a: argparse.Namespace) -> None:
@@ -241,10 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="robodual", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    q = sub.add_parser("quickstart", help="collect Meta-World demos, train a specialist on CPU, evaluate it")
+    q = sub.add_parser("quickstart", help="collect Meta-World demos, train the generalist and the dual specialist on "
+                                          "CPU, evaluate the dual policy")
     q.add_argument("--out", default="runs/quickstart")
     q.add_argument("--threads", type=int, default=None)
     q.add_argument("--fast", action="store_true", help="a tiny smoke-test version (minutes, no learning expected)")
+    q.add_argument("--specialist-only", action="store_true",
+                   help="no generalist: train and evaluate the specialist alone (about half the time)")
     q.set_defaults(fn=cmd_quickstart)
 
     c = sub.add_parser("collect", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
