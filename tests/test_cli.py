@@ -60,7 +60,7 @@ def test_quickstart_fast_smoke(tmp_path):
     assert set(summary["times_s"]) >= {"train_generalist_s", "cache_s", "train_specialist_s", "eval_s"}
 
 
-def test_quickstart_specialist_only_fast_smoke(tmp_path):
+def test_quickstart_specialist_only_fast_smoke(tmp_path, capsys):
     out = tmp_path / "qs"
     assert main(["quickstart", "--fast", "--specialist-only", "--out", str(out)]) == 0
     summary = json.loads((out / "quickstart_summary.json").read_text())
@@ -68,6 +68,10 @@ def test_quickstart_specialist_only_fast_smoke(tmp_path):
     assert not (out / "generalist").exists() and not (out / "cache").exists()
     tc = json.loads((out / "specialist" / "train_config.json").read_text())
     assert tc["generalist"] is None and tc["text_pooling"] == "tokens" and tc["overrides"] == {"guidance_scale": 1.0}
+    # the same directory does not resume as the dual quickstart (it would evaluate this run as dual)
+    assert main(["quickstart", "--fast", "--out", str(out)]) == 2
+    assert "holds the specialist-only quickstart; run it with --specialist-only" in capsys.readouterr().err
+    assert not (out / "generalist").exists()
 
 
 def test_generalist_train_eval_cache_bench(tmp_path, capsys):

@@ -62,6 +62,23 @@ def _fast(plan: QuickstartPlan) -> QuickstartPlan:
                    cache_batch_size=8, steps=20, batch_size=8, eval_episodes=1, eval_max_steps=30, eval_num_envs=1)
 
 
+def _refuse_other_mode(out: Path, dual: bool) -> None:
+    """A quickstart directory resumes its own pipeline only: the specialist run of the other mode
+    would be resumed as it was trained (dual or not) and reported under the wrong kind."""
+    saved = out / "specialist" / "train_config.json"
+    if not saved.is_file():
+        return
+    try:
+        was_dual = json.loads(saved.read_text()).get("generalist") is not None
+    except (ValueError, AttributeError):
+        raise ValueError(f"quickstart: {saved} is not a readable train config; choose another --out") from None
+    if was_dual != dual:
+        held = "the dual" if was_dual else "the specialist-only"
+        flag = "without --specialist-only" if was_dual else "with --specialist-only"
+        raise ValueError(f"quickstart: {out} holds {held} quickstart; run it {flag} to continue it, "
+                         "or choose another --out")
+
+
 def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False,
                    specialist_only: bool = False) -> dict:
     import torch
@@ -81,6 +98,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     if fast:
         plan = _fast(plan)
     out = Path(out)
+    _refuse_other_mode(out, plan.dual)
     out.mkdir(parents=True, exist_ok=True)
     stages = 5 if plan.dual else 3
     stage = iter(range(1, stages + 1))

@@ -185,7 +185,8 @@ def cmd_bench_generalist(a: argparse.Namespace) -> None:
 def cmd_quickstart(a: argparse.Namespace) -> None:
     from ..quickstart import run_quickstart
 
-    run_quickstart(a.out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only)
+    out = a.out or ("runs/quickstart-specialist" if a.specialist_only else "runs/quickstart")
+    run_quickstart(out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only)
 
 
 def cmd_export(a: argparse.Namespace) -> None:
@@ -243,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("quickstart", help="collect Meta-World demos, train the generalist and the dual specialist on "
                                           "CPU, evaluate the dual policy")
-    q.add_argument("--out", default="runs/quickstart")
+    q.add_argument("--out", default=None,
+                   help="output directory (default: runs/quickstart, with --specialist-only runs/quickstart-specialist)")
     q.add_argument("--threads", type=int, default=None)
     q.add_argument("--fast", action="store_true", help="a tiny smoke-test version (minutes, no learning expected)")
     q.add_argument("--specialist-only", action="store_true",
