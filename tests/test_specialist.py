@@ -562,3 +562,55 @@ def test_old_config_without_timestep_spacing_samples_as_before():
     assert SpecialistConfig.from_dict(d).timestep_spacing == "linspace"
     d["noise_scheduler_type"] = "DDPM"
     assert SpecialistConfig.from_dict(d).timestep_spacing == "leading"
+
+
+@pytest.mark.parametrize("generalist", [False, True])
+def test_unguided_steps_run_the_conditional_rows_alone(generalist, monkeypatch):
+    """Outside the guidance interval a step runs the conditional branch's B rows, not 2B of which
+    half are thrown away: the default interval runs [2B, B, B, B, B] rows (eager and fast), and
+    the fast denoiser's conditional rows alone equal those of the stacked call."""
+    from robodual.specialist import inference as fast_impl
+    from robodual.specialist.guidance import encode_branches
+
+    kw = dict(use_generalist_actions=True, guided_conditions=("proprio", "latents", "generalist_actions")) if generalist else {}
+    cfg = tiny_cfg(timestep_spacing="linspace", **kw)
+    model = SpecialistModel(cfg).eval()
+    randomize(model)
+    sched = make_scheduler(cfg)
+    cond = make_cond()
+    if generalist:
+        g = torch.Generator().manual_seed(3)
+        cond.generalist_actions = torch.randn(2, 6, 3, generator=g)
+        cond.generalist_actions_mask = torch.tensor([[True] * 6, [True] * 3 + [False] * 3])
+    noise = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1))
+
+    rows: list[int] = []
+    denoise, call = model.denoise, fast_impl.FastDenoiser.__call__
+    monkeypatch.setattr(model, "denoise", lambda x, t, enc: rows.append(x.shape[0]) or denoise(x, t, enc))
+    monkeypatch.setattr(fast_impl.FastDenoiser, "__call__",
+                        lambda self, i, x, branches=None: (lambda out: rows.append(out.shape[0]) or out)(
+                            call(self, i, x, branches)))
+    outs = {}
+    for path in ("eager", "fast"):
+        for scale, interval, want in [(3.0, (0.8, 1.0), [4, 2, 2, 2, 2]), (3.0, (0.0, 1.0), [4] * 5),
+                                      (1.0, (0.8, 1.0), [2] * 5)]:
+            model.cfg.guidance_interval = interval
+            rows.clear()
+            outs[path, scale, interval] = sample(model, sched, cond, guidance_scale=scale, noise=noise, inference=path)
+            assert rows == want, (path, scale, interval)
+    model.cfg.guidance_interval = (0.8, 1.0)
+    first = outs["eager", 3.0, (0.8, 1.0)]
+    torch.testing.assert_close(first, _manual_guided_loop(model, sched, cond, noise, 3.0, [0]), rtol=0, atol=1e-4)
+    torch.testing.assert_close(outs["fast", 3.0, (0.8, 1.0)], first, rtol=0, atol=1e-4)
+
+    with torch.no_grad():
+        enc, use_cfg = encode_branches(model, cond, 3.0, fast=True)
+        ts = torch.tensor([99, 74, 50, 25, 0])
+        den = fast_impl.FastDenoiser(model, enc, ts, 2)
+        for i in range(5):
+            both, alone = call(den, i, noise), call(den, i, noise, 1)
+            assert both.shape[0] == 4 and alone.shape[0] == 2
+            torch.testing.assert_close(alone, both[:2], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(alone, denoise(noise, ts[i].expand(2), enc.head(2)), rtol=1e-4, atol=1e-5)
+        with pytest.raises(ValueError, match="branches must be 1 to 2"):
+            call(den, 0, noise, 3)

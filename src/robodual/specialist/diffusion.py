@@ -27,7 +27,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 from ..records import SpecialistCondition
 from . import graph_runtime as _graph
 from . import inference as _inference
-from .guidance import combine, encode_branches, guidance_drop, guided, guided_steps  # noqa: F401  (guidance_drop, guided: part of this API)
+from .guidance import combine, encode_branches, guidance_drop, guided, guided_steps, step_branches  # noqa: F401  (guidance_drop, guided: part of this API)
 from .configuration import GUIDABLE, SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
@@ -248,26 +248,20 @@ def _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_st
     if fast:  # DDIM through specialist/inference.py
         ddim = _inference.DDIMSteps(scheduler, steps, device=device)
         run = _inference.FastDenoiser(model, enc, ddim.timesteps, repeats)
-        on = guided_steps(cfg, ddim.timesteps)
-        for i in range(len(ddim)):
-            out = run(i, x)
-            if use_cfg:
-                out = combine(out, scale, on[i])
-            x = ddim.step(i, out, x, generator)
+        for i, n in enumerate(step_branches(use_cfg, guided_steps(cfg, ddim.timesteps))):
+            out = run(i, x, n)
+            x = ddim.step(i, combine(out, scale) if n == 2 else out, x, generator)
         return x
     # eager: the plain module code and the scheduler's own step, as in a diffusers pipeline
     scheduler.set_timesteps(steps, device=device)
     sigma0 = scheduler.init_noise_sigma
     if not (isinstance(sigma0, (int, float)) and sigma0 == 1):
         x = x * sigma0
-    on = guided_steps(cfg, scheduler.timesteps)
-    for i, t in enumerate(scheduler.timesteps):
-        inp = torch.cat([x] * repeats) if repeats > 1 else x
-        inp = scheduler.scale_model_input(inp, t)
-        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc)
-        if use_cfg:
-            out = combine(out, scale, on[i])
-        x = scheduler.step(out, t, x, generator=generator).prev_sample
+    enc_cond = enc.head(x.shape[0]) if use_cfg else enc  # the conditional branch's rows
+    for i, (t, n) in enumerate(zip(scheduler.timesteps, step_branches(use_cfg, guided_steps(cfg, scheduler.timesteps)))):
+        inp = scheduler.scale_model_input(torch.cat([x] * n) if n > 1 else x, t)
+        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc if n == 2 else enc_cond)
+        x = scheduler.step(combine(out, scale) if n == 2 else out, t, x, generator=generator).prev_sample
     return x
 
 

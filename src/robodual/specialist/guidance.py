@@ -36,11 +36,17 @@ def guided_steps(cfg: SpecialistConfig, timesteps) -> list[bool]:
     return [low <= float(t) / top <= high for t in timesteps]
 
 
-def combine(out: torch.Tensor, scale: float, guide: bool) -> torch.Tensor:
-    """The step's output from the stacked branches (conditional rows first): guided, or the
-    conditional rows alone on a step outside the guidance interval."""
+def combine(out: torch.Tensor, scale: float) -> torch.Tensor:
+    """The guided output of a step from its stacked branches (conditional rows first). A step
+    outside the guidance interval runs the conditional rows alone (`step_branches`)."""
     cond_out, uncond_out = out.chunk(2)
-    return guided(cond_out, uncond_out, scale) if guide else cond_out
+    return guided(cond_out, uncond_out, scale)
+
+
+def step_branches(use_cfg: bool, guided_steps: list[bool]) -> list[int]:
+    """The branches each sampling step runs: both (2) on a guided step, else the conditional
+    one (1), whose output is the step's output: an unguided step costs half a guided one."""
+    return [2 if use_cfg and g else 1 for g in guided_steps]
 
 
 def uses_guidance(cfg: SpecialistConfig, scale: float) -> bool:

@@ -348,17 +348,24 @@ class FastDenoiser:
         self.gelu = [b.mlp[1].approximate for b in model.blocks]
 
     @torch.no_grad()
-    def __call__(self, i: int, x: torch.Tensor) -> torch.Tensor:
+    def __call__(self, i: int, x: torch.Tensor, branches: int | None = None) -> torch.Tensor:
+        """The model output at step i for the noisy sample x (B, k_s, A): (repeats * B, k_s, A),
+        or with branches=1 the first (conditional) branch's B rows alone, which cost a
+        1 / repeats share of the work (a step guidance skips)."""
         model = self.model
-        N, B, T, W, H, R = self.N, self.B, self.T, self.W, self.H, self.repeats
+        B, T, W, H = self.B, self.T, self.W, self.H
+        R = self.repeats if branches is None else branches
+        if not 1 <= R <= self.repeats:
+            raise ValueError(f"branches must be 1 to {self.repeats}, got {branches}")
+        N, part = R * B, R != self.repeats  # part: the leading rows of every precomputed tensor
         D = W // H
         xin = F.linear(x.to(self.dtype), self.in_w, self.in_b)  # (B, T, W)
         if self.in_const is not None:
-            h = (self.in_const + xin).view(N, T, W)
+            h = (self.in_const[:R] + xin).view(N, T, W)
         else:
             h = xin if R == 1 else xin.expand(R, B, T, W).reshape(N, T, W)
         for j, b in enumerate(model.blocks):
-            sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = (m[i] for m in self.mods[j])
+            sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = (m[i][:N] if part else m[i] for m in self.mods[j])
             # self-attention (causal, RoPE on queries and keys)
             y = torch.addcmul(sh1, _ln(h, b.norm1), sc1)
             qkv = _lin(y, b.self_attn.qkv).view(N, T, 3, H, D)
@@ -374,9 +381,13 @@ class FastDenoiser:
             y = torch.addcmul(sh2, _ln(h, b.norm2), sc2)
             q = _lin(y, b.cross_attn.q).view(N, T, H, D).transpose(1, 2)
             k, v = self.kv[j]
+            if part and k.shape[0] == self.N:
+                k, v = k[:N], v[:N]
             if k.shape[0] != N:
                 k, v = k.expand(N, -1, -1, -1), v.expand(N, -1, -1, -1)
             mask = self.mask
+            if part and mask is not None and mask.shape[0] == self.N:
+                mask = mask[:N]
             if mask is not None and mask.shape[0] != N:
                 mask = mask.expand(N, -1, -1, -1)
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(N, T, W)
@@ -385,5 +396,8 @@ class FastDenoiser:
             y = torch.addcmul(sh3, _ln(h, b.norm3), sc3)
             y = _lin(F.gelu(_lin(y, b.mlp[0]), approximate=self.gelu[j]), b.mlp[3])
             h = torch.addcmul(h, g3, y)
-        y = torch.addcmul(self.final_shift[i], _ln(h, model.final_norm), self.final_scale1p[i])
+        shift, scale1p = self.final_shift[i], self.final_scale1p[i]
+        if part:
+            shift, scale1p = shift[:N], scale1p[:N]
+        y = torch.addcmul(shift, _ln(h, model.final_norm), scale1p)
         return _lin(y, model.action_out)

@@ -283,6 +283,13 @@ class EncodedCondition:
     gen_actions: torch.Tensor | None  # (B, k_s, A)
     gen_mask: torch.Tensor | None  # (B, k_s) bool
 
+    def head(self, n: int) -> "EncodedCondition":
+        """The first n rows: with both guidance branches stacked, n = B gives the conditional one."""
+        cut = lambda a: None if a is None else a[:n]  # noqa: E731
+        return EncodedCondition(cond_vec=self.cond_vec[:n], context_mask=self.context_mask[:n],
+                                context_kv=[(k[:n], v[:n]) for k, v in self.context_kv],
+                                gen_actions=cut(self.gen_actions), gen_mask=cut(self.gen_mask))
+
     def repeat_for_guidance(self, uncond: "EncodedCondition") -> "EncodedCondition":
         """Stack the conditional and unconditional branches along the batch."""
         cat = lambda a, b: None if a is None else torch.cat([a, b])  # noqa: E731
