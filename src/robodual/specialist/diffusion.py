@@ -280,7 +280,8 @@ def sample(
     """Sample a normalised action chunk (B, k_s, A).
 
     The condition is encoded once (sensor tokens and the cross-attention keys/values are shared
-    by every denoising step); with guidance both branches run as one batch of 2B.
+    by every denoising step); with guidance both branches run as one batch of 2B on the guided
+    steps (`guidance_interval`), the conditional B rows alone on the others.
     inference: "auto" (default) | "fast" | "eager" | "ort", see the module doc and
     `resolve_inference`.
     noise: the initial sample (default: drawn from `generator`); schedulers whose initial noise
