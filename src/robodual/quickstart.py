@@ -3,9 +3,9 @@
 Collects scripted Meta-World demonstrations, trains the tiny VLA generalist on them, caches its
 outputs on every training frame, trains the `cpu` preset specialist conditioned on them
 (latency-aware), and evaluates the dual policy, the generalist running asynchronously on simulated
-time, on seeds the demonstrations never used. About an hour on two CPU cores; `specialist_only`
-(`--specialist-only`) skips the generalist and takes about half. The README states what each
-reaches.
+time, on seeds the demonstrations never used. About two hours on two CPU cores, most of it the
+generalist's training; `specialist_only` (`--specialist-only`) skips the generalist and its cache.
+The README states what each reaches and takes.
 """
 
 from __future__ import annotations
