@@ -11,6 +11,7 @@ from robodual.specialist import inference
 from robodual.specialist.configuration import SensorConfig, SpecialistConfig
 from robodual.specialist.diffusion import encode_for_sampling, make_scheduler, sample
 from robodual.specialist.inference import DDIMSteps
+from robodual.specialist.schedulers import DDIMScheduler as NextStepDDIM
 from robodual.specialist.modeling import SensorEncoder, SpecialistModel
 
 
@@ -127,29 +128,33 @@ def test_count_flops_counts_matmuls_and_the_bench_reports_flops_and_peak():
 
 @pytest.mark.parametrize("spacing,timesteps", [("linspace", [99, 74, 50, 25, 0]), ("trailing", [99, 79, 59, 39, 19]),
                                                ("leading", [80, 60, 40, 20, 0])])
-def test_ddim_steps_last_step_lands_on_final_alpha_as_diffusers(spacing, timesteps):
-    """The last step's previous time step is negative (19 - 20 = -1, 0 - 20 = -20): both diffusers
-    and DDIMSteps then use final_alpha_cumprod (1), so a clean-sample output is returned as is."""
+def test_every_ddim_step_lands_on_the_next_listed_timestep(spacing, timesteps):
+    """Given the true clean sample as its output, step i returns exactly the noisy sample at the
+    next listed timestep, and the clean sample after the last, on the eager scheduler's `step`
+    and on DDIMSteps (the fast path and the graph). diffusers' own step goes to t - T // steps,
+    which for "linspace" is not the next entry (diffusers issue #11347): it fails this test."""
     sched = make_scheduler(small_cfg(timestep_spacing=spacing))
     ddim = DDIMSteps(sched, 5)
-    assert ddim.timesteps.tolist() == timesteps
-    assert sched.final_alpha_cumprod.item() == 1.0
-    sa, sb, sa_prev, dir_coef = ddim.coefs[-1]
-    assert sa_prev.item() == 1.0 and dir_coef.item() == 0.0
-    a_t = sched.alphas_cumprod[timesteps[-1]]
-    assert torch.equal(sa, a_t ** 0.5) and torch.equal(sb, (1 - a_t) ** 0.5)
-    for i, t in enumerate(timesteps[:-1]):  # the other steps go to t - 20 (linspace: not the next entry)
-        assert torch.equal(ddim.coefs[i][2], sched.alphas_cumprod[t - 20] ** 0.5), (i, t)
-        assert (t - 20 == timesteps[i + 1]) == (spacing != "linspace")
-    x0, x = torch.rand(2, 6, 3) * 2 - 1, torch.randn(2, 6, 3)
-    ref = DDIMScheduler.from_config(sched.config)
-    ref.set_timesteps(5)
-    assert torch.equal(ddim.step(4, x0, x), x0)
-    assert torch.equal(ddim.step(4, x0, x), ref.step(x0, ref.timesteps[4], x).prev_sample)
+    assert ddim.timesteps.tolist() == timesteps and sched.final_alpha_cumprod.item() == 1.0
+    g = torch.Generator().manual_seed(0)
+    x0, eps = torch.rand(2, 6, 3, generator=g) * 2 - 1, torch.randn(2, 6, 3, generator=g)
+    noisy = lambda t: sched.add_noise(x0, eps, torch.tensor([t]))  # noqa: E731
+    targets = [noisy(t) for t in timesteps[1:]] + [x0]
+    upstream = DDIMScheduler.from_config(sched.config)
+    upstream.set_timesteps(5)
+    for i, t in enumerate(timesteps):
+        x = noisy(t)
+        torch.testing.assert_close(ddim.step(i, x0, x), targets[i], rtol=0, atol=1e-6)
+        torch.testing.assert_close(sched.step(x0, t, x).prev_sample, targets[i], rtol=0, atol=1e-6)
+        off = (upstream.step(x0, t, x).prev_sample - targets[i]).abs().max().item()
+        assert (off > 1e-3) == (spacing == "linspace" and i < 4), (i, off)  # the upstream defect, linspace only
+    assert torch.equal(ddim.step(4, x0, noisy(timesteps[-1])), x0)
+    with pytest.raises(ValueError, match="not one of the scheduler's timesteps"):
+        sched.step(x0, 42, x0)
 
 
 def test_ddim_steps_fall_back_for_thresholding():
-    sched = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
+    sched = NextStepDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
                           thresholding=True, clip_sample=False)
     ref = DDIMScheduler.from_config(sched.config)
     ddim = DDIMSteps(sched, 5)
@@ -277,7 +282,7 @@ def test_inference_argument_is_validated_and_fast_names_what_it_does_not_cover()
     sched, cond = make_scheduler(cfg), make_cond()
     with pytest.raises(ValueError, match="inference must be one of"):
         sample(model, sched, cond, inference="turbo")
-    thresh = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
+    thresh = NextStepDDIM(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
                            thresholding=True, clip_sample=False)
     assert "thresholding" in inference.supports(model, thresh)
     with pytest.raises(ValueError, match="thresholding"):

@@ -6,6 +6,8 @@ import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler, EulerDiscreteScheduler
 
+from robodual.specialist.schedulers import DDIMScheduler as NextStepDDIM
+
 from robodual.policies.conditioning import shifted_window
 from robodual.records import SpecialistCondition
 from robodual.specialist.aggregation import TemporalAggregator
@@ -315,7 +317,7 @@ def test_swapped_scheduler_samples_eagerly_with_one_warning(name, cls, monkeypat
     assert type(sched) is cls and sched.config.num_train_timesteps == 100
     assert sched.config.prediction_type == "sample" and sched.config.beta_schedule == "squaredcos_cap_v2"
     cond = make_cond()
-    with pytest.warns(UserWarning, match=f"{cls.__name__}.*only DDIMScheduler"):
+    with pytest.warns(UserWarning, match=f"{cls.__name__}.*only .*DDIMScheduler"):
         a = sample(model, sched, cond, generator=torch.Generator().manual_seed(0), inference="auto")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -331,10 +333,11 @@ def test_swapped_scheduler_samples_eagerly_with_one_warning(name, cls, monkeypat
 
 
 def test_any_diffusers_scheduler_class_name_works():
-    for name, cls in (("EulerDiscrete", EulerDiscreteScheduler), ("DDIMScheduler", DDIMScheduler)):
+    for name, cls in (("EulerDiscrete", EulerDiscreteScheduler), ("DDIMScheduler", NextStepDDIM)):
         cfg = tiny_cfg(noise_scheduler_type=name)
         sched = make_scheduler(cfg)
         assert type(sched) is cls
+    assert issubclass(NextStepDDIM, DDIMScheduler)
     # a sigma-space scheduler: training sees the same variance-preserving sample as DDIM's
     cfg = tiny_cfg(noise_scheduler_type="EulerDiscrete")
     euler, ddim = make_scheduler(cfg), make_scheduler(tiny_cfg())
@@ -367,7 +370,7 @@ def test_old_config_without_scheduler_type_loads_as_ddim():
     before = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", prediction_type="sample",
                            clip_sample=True, clip_sample_range=1.0, set_alpha_to_one=True, steps_offset=0)
     values = lambda c: {k: v for k, v in c.items() if k != "_use_default_values"}  # noqa: E731 (which were passed)
-    assert type(sched) is DDIMScheduler and values(sched.config) == values(before.config)
+    assert type(sched) is NextStepDDIM and values(sched.config) == values(before.config)
     assert sched.config.timestep_spacing == "leading"
     sched.set_timesteps(5)
     before.set_timesteps(5)

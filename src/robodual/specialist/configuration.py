@@ -48,6 +48,8 @@ def scheduler_class(name: str) -> type:
 
     cls_name = scheduler_class_name(name)
     cls = getattr(diffusers, cls_name, None)
+    if cls_name == "DDIMScheduler":  # diffusers' DDIM stepping to the next listed timestep (#11347)
+        from .schedulers import DDIMScheduler as cls
     if not (isinstance(cls, type) and issubclass(cls, diffusers.SchedulerMixin)):
         raise ValueError(
             f"specialist config: noise_scheduler_type {name!r} is not a diffusers scheduler "

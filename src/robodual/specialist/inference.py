@@ -18,12 +18,12 @@ computes the same functions:
   branches, applies RoPE to queries and keys in one go, uses fused multiply-adds for modulation
   and gated residuals, and turns the key-padding mask into an additive mask once.
 * `DDIMSteps`: `DDIMScheduler.step` (eta = 0) with the per-step coefficients computed once per
-  `set_timesteps`; bitwise equal to diffusers.
+  `set_timesteps`; bitwise equal to `schedulers.DDIMScheduler.step`.
 
 Results equal the module code up to float rounding (~1e-6; `DDIMSteps` exactly), checked by
 tests/test_bench.py. `supports(model, scheduler)` returns None when this module covers the model
 and scheduler, else the reason: the fast path covers a plain `SpecialistModel` (no hooks, no
-active dropout) sampled with diffusers' `DDIMScheduler` (no dynamic thresholding); other
+active dropout) sampled with `schedulers.DDIMScheduler` (no dynamic thresholding); other
 schedulers run the plain code and their own `step`.
 """
 
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from diffusers import DDIMScheduler
+from .schedulers import DDIMScheduler
 from torch import nn
 
 from .modeling import (
@@ -63,8 +63,8 @@ def _hooked(*modules: nn.Module) -> nn.Module | None:
 
 def _scheduler_reason(scheduler) -> str | None:
     if type(scheduler) is not DDIMScheduler:
-        return (f"the scheduler is {type(scheduler).__name__}; the fast path covers only DDIMScheduler "
-                "(noise_scheduler_type 'DDIM')")
+        return (f"the scheduler is {type(scheduler).__module__}.{type(scheduler).__name__}; the fast path covers "
+                "only robodual.specialist.schedulers.DDIMScheduler (noise_scheduler_type 'DDIM')")
     c = scheduler.config
     if c.thresholding:
         return "the DDIM scheduler uses dynamic thresholding, which the fast path does not reproduce"
@@ -224,7 +224,7 @@ class DDIMSteps:
     coefficients computed once per `set_timesteps` instead of once per call.
 
     The coefficients are the same 0-d tensors, combined by the same operations in the same order
-    as in diffusers' `DDIMScheduler.step`, so results are bitwise identical (checked by
+    as in `schedulers.DDIMScheduler.step`, so results are bitwise identical (checked by
     tests/test_bench.py for every `timestep_spacing`). A scheduler it does not reproduce (`exact` False: dynamic
     thresholding, another scheduler class) is stepped by its own `step`.
     """
@@ -241,12 +241,10 @@ class DDIMSteps:
         self._n = len(self.timesteps)
         if not self.exact:
             return
-        ratio = c.num_train_timesteps // scheduler.num_inference_steps
         for t in self.timesteps.tolist():
-            # diffusers' previous step, whatever the spacing: t - T // steps, not the next entry
-            # of `timesteps` (they differ when steps does not divide T). Negative (trailing's
-            # last step 19 - 20 = -1, leading's 0 - 20) -> final_alpha_cumprod (1: set_alpha_to_one).
-            prev = t - ratio
+            # the next listed timestep (schedulers.DDIMScheduler; -1 after the last step ->
+            # final_alpha_cumprod, 1 with set_alpha_to_one)
+            prev = scheduler.previous_timestep(t)
             a_t = scheduler.alphas_cumprod[t]
             a_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
             b_t = 1 - a_t

@@ -223,7 +223,13 @@ class GeneralistTrainConfig(TrainConfig):
             fresh weights (fine-tuning a broadly pretrained generalist on target tasks): its
             backend config and action statistics are kept, so the dataset must have its cameras,
             image size and action dimension, and backend, model_path, chunk_size and overrides
-            are left unset.
+            are left unset. The dataset may record other cameras and another image size: its
+            cameras are mapped in order onto the generalist's view slots (the mapping is saved
+            with the run) and its images are resized to the generalist's input.
+        camera_pool: the generalist gets one view slot, named after the first of the run's
+            cameras (`cameras`, or all the dataset's), and each sample fills it from a camera
+            drawn uniformly from all of them: pretraining on several views, so that no one
+            camera is the only one the generalist knows.
     """
 
     batch_size: int = 32
@@ -233,10 +239,12 @@ class GeneralistTrainConfig(TrainConfig):
     lora_rank: int | None = None
     chunk_size: int | None = None
     init_from: str | None = None
+    camera_pool: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check(self.backend in ("tiny", "hf"), "backend", "tiny or hf", self.backend)
+        _check(isinstance(self.camera_pool, bool), "camera_pool", "true or false", self.camera_pool)
         _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from.strip() != ""),
                "init_from", "a generalist run or policy directory", self.init_from)
         if self.init_from is not None:

@@ -32,6 +32,8 @@ def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tu
     image_keys = dataset_image_keys(ds, tc.cameras)
     if not image_keys:
         raise ValueError(f"dataset {ds.root} has no image features; the generalist needs at least one camera")
+    if tc.camera_pool:  # one view slot, named after the first camera, fed by all of them
+        image_keys = image_keys[:1]
     data_size = int(ds.features[image_keys[0]]["shape"][0])
     kw: dict = {}
     if tc.backend == "tiny":
@@ -68,16 +70,27 @@ def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.devi
         raise ValueError(f"init_from: {tc.init_from} is a {gcfg.backend!r} generalist, the run's backend is "
                          f"{tc.backend!r}")
     want = dataset_image_keys(ds, tc.cameras)
-    if list(gcfg.image_keys) != list(want):
-        raise ValueError(f"init_from: the generalist reads cameras {list(gcfg.image_keys)}, the dataset gives {want}")
+    if tc.camera_pool:
+        want = want[:1]
+    slots = list(gcfg.image_keys)
+    if len(slots) != len(want):
+        raise ValueError(f"init_from: the generalist has {len(slots)} view slot(s) {slots}, the run gives "
+                         f"{len(want)} camera(s) {want}; choose {len(slots)} with --cameras")
+    camera_map = {}
+    if slots != list(want):  # the dataset's cameras fill the generalist's view slots, in order
+        camera_map = {new: old for new, old in zip(want, slots) if new != old}
+        gcfg.image_keys = list(want)
     dim = int(ds.features[ACTION_KEY]["shape"][0]) if ACTION_KEY in ds.features else None
     if dim != gcfg.action_dim:
         raise ValueError(f"init_from: the generalist acts in {gcfg.action_dim} dimensions, the dataset's "
                          f"{ACTION_KEY!r} has {dim}")
-    size = int(ds.features[want[0]]["shape"][0])
+    size = int(ds.features[want[0]]["shape"][0])  # resized to the generalist's input
     if tc.image_size is not None and tc.image_size != getattr(gcfg, "image_size", tc.image_size):
-        raise ValueError(f"init_from: image_size {tc.image_size} differs from the generalist's {gcfg.image_size}")
+        raise ValueError(f"init_from: image_size {tc.image_size} differs from the generalist's {gcfg.image_size}"
+                         " (the dataset's images are resized to it; leave image_size unset)")
     base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from))
+    if camera_map:
+        base.extra["camera_map"] = camera_map
     base.generalist.train()
     return base
 
@@ -95,9 +108,11 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
         policy = GeneralistPolicy(model, stats, ACTION_KEY, extra)
 
     image_keys = gcfg.image_keys
-    keys = [*image_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
+    # camera_pool: every camera of the run is read, and each sample's view slot takes one of them
+    read_keys = dataset_image_keys(ds, tc.cameras) if tc.camera_pool else list(image_keys)
+    keys = [*read_keys, STATE_KEY, ACTION_KEY, "episode_index", "task_index"]
     rank, world = rank_and_world()
-    sampler = ChunkSampler(training_columns(ds, keys, tc), image_keys=image_keys, chunk_size=gcfg.chunk_size,
+    sampler = ChunkSampler(training_columns(ds, keys, tc), image_keys=read_keys, chunk_size=gcfg.chunk_size,
                            rank=rank, world_size=world)  # frames on disk or in memory (tc.frame_store)
     tasks = list(ds.tasks)
     # Instruction augmentation: each sample's prompt is drawn from its task's phrasings (one per
@@ -115,6 +130,9 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
             instructions = [phrasings[i][j] for i, j in zip(ti, pick)]
         else:
             instructions = [phrasings[i][0] for i in ti]
+        if tc.camera_pool:
+            views = rng.integers(0, len(read_keys), size=len(ti))
+            b[image_keys[0]] = np.stack([b[k] for k in read_keys])[views, np.arange(len(ti))]
         if aug_size is None:
             images = {k: torch.as_tensor(b[k], device=device) for k in image_keys}
         else:

@@ -1,0 +1,197 @@
+"""`robodual pretrain generalist`: the recipe of a shipped generalist (`generalist.shipped`).
+
+A generalist trained from scratch on a few target demonstrations knows nothing its specialist
+does not. This recipe pretrains one on scripted demonstrations of many Meta-World tasks, so that
+a user's own (held-out) task borrows what it learned elsewhere, as the paper's OpenVLA does
+from its ~970k pretraining episodes:
+
+1. **survey**: the scripted expert's success on every Meta-World task (`survey_experts`); a task
+   whose expert succeeds on fewer than `min_expert_success` of the survey seeds is left out;
+2. **collect**: `episodes` successful demonstrations of every kept task that is not held out,
+   from several cameras (`cameras`) at `image_size`, seeds from `seed_start`;
+3. **train**: the tiny generalist with one *view slot* fed by a camera drawn per sample from all
+   of `cameras` (`GeneralistTrainConfig.camera_pool`), so no one camera is the one it knows;
+4. **evaluate**: the generalist alone on `eval_episodes` unseen seeds per task, on
+   `eval_tasks` of the pretraining tasks, and write the model card.
+
+Every stage resumes where a killed run stopped (the survey and evaluation from their JSON, the
+collection from its bookkeeping, the training from its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+#: The target tasks of the claims experiments and the quickstart: held out of pretraining, as
+#: Meta-World's ML45 split holds out its test tasks, so that fine-tuning on them measures transfer.
+HELD_OUT_TASKS = ["drawer-open", "drawer-close", "button-press-topdown", "handle-press",
+                  "door-open", "door-close", "window-open", "window-close"]
+
+
+@dataclass
+class PretrainPlan:
+    """What `run_pretrain` does. The defaults are the recipe of the shipped `tiny-mt50`.
+
+    Args:
+        name: the generalist's shipped name.
+        held_out: tasks never collected for pretraining.
+        survey_seeds: seeds of the expert survey (apart from collection and evaluation seeds).
+        survey_start: the first survey seed.
+        min_expert_success: a task whose expert succeeds on fewer of the survey seeds is left out.
+        cameras: Meta-World cameras recorded; each sample's view is drawn from them.
+        image_size: rendered image side in pixels (the generalist's input).
+        episodes: successful demonstrations per pretraining task.
+        seed_start: first collection seed (apart from the target tasks' 0... and evaluation's 100000...).
+        steps, batch_size, lr, save_every: the generalist's training.
+        overrides: `TinyGeneralistConfig` fields (the model's size).
+        eval_tasks: pretraining tasks the card evaluates the generalist alone on.
+        eval_episodes: episodes per evaluated task, seeds from `eval_seed_start`.
+        eval_max_steps: step limit of an evaluation episode.
+    """
+
+    name: str = "tiny-mt50"
+    held_out: list[str] = field(default_factory=lambda: list(HELD_OUT_TASKS))
+    survey_seeds: int = 10
+    survey_start: int = 900_000
+    min_expert_success: float = 0.8
+    cameras: list[str] = field(default_factory=lambda: ["topview", "corner2", "corner"])
+    image_size: int = 64
+    episodes: int = 10
+    seed_start: int = 50_000
+    steps: int = 12_000
+    batch_size: int = 64
+    lr: float = 1e-3
+    save_every: int = 500
+    overrides: dict = field(default_factory=dict)
+    eval_tasks: list[str] = field(default_factory=lambda: [
+        "button-press", "coffee-button", "plate-slide", "reach", "faucet-open", "faucet-close",
+        "drawer-open", "door-unlock", "lever-pull", "dial-turn", "handle-pull", "window-open"])
+    eval_episodes: int = 10
+    eval_seed_start: int = 100_000
+    eval_max_steps: int = 300
+
+
+def survey_experts(tasks: list[str], seeds: list[int], max_episode_steps: int = 500) -> dict:
+    """The scripted expert's success on each task and seed (rendered at 8 px: the expert reads
+    the simulator's state, not the image). Returns {task: {"successes": n, "episodes": n,
+    "failed_seeds": [...], "mean_steps": float}}."""
+    from .envs.collect import rollout_expert
+    from .envs.metaworld import MetaWorldEnv
+
+    out = {}
+    for task in tasks:
+        env = MetaWorldEnv(task, cameras=["topview"], image_size=8, max_episode_steps=max_episode_steps,
+                           terminate_after_success=0)
+        ok, failed, steps = 0, [], []
+        try:
+            for s in seeds:
+                success, frames = rollout_expert(env, s)
+                ok += success
+                steps.append(len(frames["action"]))
+                if not success:
+                    failed.append(int(s))
+        finally:
+            env.close()
+        out[task] = {"successes": ok, "episodes": len(seeds), "failed_seeds": failed,
+                     "mean_steps": round(float(sum(steps)) / max(1, len(steps)), 1)}
+    return out
+
+
+def pretraining_tasks(plan: PretrainPlan, survey: dict) -> tuple[list[str], dict[str, str]]:
+    """The tasks pretraining collects, and each left-out task with its reason."""
+    kept, left = [], {}
+    for task, r in survey.items():
+        rate = r["successes"] / max(1, r["episodes"])
+        if task in plan.held_out:
+            left[task] = "held out (a target task)"
+        elif rate < plan.min_expert_success:
+            left[task] = f"expert succeeds on {r['successes']}/{r['episodes']} survey seeds"
+        else:
+            kept.append(task)
+    return kept, left
+
+
+def _json(path: Path, compute):
+    if path.is_file():
+        return json.loads(path.read_text())
+    value = compute()
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value, indent=2))
+    tmp.replace(path)
+    return value
+
+
+def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int | None = None,
+                 stages: tuple[str, ...] = ("survey", "collect", "train", "evaluate")) -> dict:
+    """Run the recipe into `out` (resumable); returns the summary written to `out/pretrain.json`."""
+    import torch
+
+    from .envs.collect import collect
+    from .envs.metaworld import TASKS
+    from .training.config import GeneralistTrainConfig
+    from .training.train_generalist import train_generalist
+
+    plan = plan or PretrainPlan()
+    if threads:
+        torch.set_num_threads(threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path = out / "pretrain.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    summary["plan"] = asdict(plan)
+    times = summary.setdefault("times_s", {})
+
+    def save() -> None:
+        tmp = summary_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        tmp.replace(summary_path)
+
+    t = time.perf_counter()
+    seeds = list(range(plan.survey_start, plan.survey_start + plan.survey_seeds))
+    survey = _json(out / "expert_survey.json", lambda: survey_experts(list(TASKS), seeds))
+    times.setdefault("survey_s", round(time.perf_counter() - t, 1))
+    kept, left = pretraining_tasks(plan, survey)
+    summary.update(tasks=kept, left_out=left)
+    save()
+    print(f"pretraining tasks: {len(kept)}; left out: {left}", flush=True)
+    if "collect" not in stages:
+        return summary
+
+    data = out / "dataset"
+    t = time.perf_counter()
+    collect("metaworld", kept, plan.episodes, image_size=plan.image_size, cameras=plan.cameras, out=data,
+            seed_start=plan.seed_start, resume=data.exists())
+    times["collect_s"] = times.get("collect_s", 0) + round(time.perf_counter() - t, 1)
+    save()
+    if "train" not in stages:
+        return summary
+
+    run = out / "generalist"
+    t = time.perf_counter()
+    tc = GeneralistTrainConfig(dataset=str(data), out=str(run), backend="tiny", steps=plan.steps,
+                               batch_size=plan.batch_size, lr=plan.lr, save_every=plan.save_every,
+                               keep_checkpoints=1, camera_pool=True, threads=threads,
+                               overrides=dict(plan.overrides))
+    policy_dir = train_generalist(tc, resume=(run / "train_config.json").is_file())
+    times["train_s"] = times.get("train_s", 0) + round(time.perf_counter() - t, 1)
+    summary["policy"] = str(policy_dir)
+    save()
+    if "evaluate" not in stages:
+        return summary
+
+    from .evaluation.config import EvalConfig, run_eval
+
+    t = time.perf_counter()
+    tasks = [x for x in plan.eval_tasks if x in kept]
+    info = run_eval(EvalConfig(policy=str(policy_dir), tasks=",".join(tasks), out=str(out / "eval"),
+                               episodes=plan.eval_episodes, seed_start=plan.eval_seed_start,
+                               max_steps=plan.eval_max_steps, threads=threads))
+    times["eval_s"] = round(time.perf_counter() - t, 1)
+    summary["eval"] = {"per_task_pc_success": {k: v["pc_success"] for k, v in info["per_task"].items()},
+                       "overall_pc_success": info["overall"]["pc_success"],
+                       "overall_ci95": info["overall"].get("ci95")}
+    save()
+    return summary
