@@ -11,11 +11,14 @@ from robodual.data import LeRobotDatasetWriter
 CAM = "observation.images.cam"
 
 
-def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 12, size: int = 16, seed: int = 0) -> Path:
-    """Images whose brightness encodes the action, so a policy has something to learn."""
+def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 12, size: int = 16, seed: int = 0,
+                            cameras: tuple[str, ...] = (CAM,)) -> Path:
+    """Images whose brightness encodes the action, so a policy has something to learn; cameras
+    after the first of `cameras` show it inverted (so the cameras differ)."""
     rng = np.random.default_rng(seed)
     features = {
-        CAM: {"dtype": "image", "shape": [size, size, 3], "names": ["height", "width", "channels"]},
+        **{cam: {"dtype": "image", "shape": [size, size, 3], "names": ["height", "width", "channels"]}
+           for cam in cameras},
         "observation.state": {"dtype": "float32", "shape": [4], "names": ["x", "y", "z", "grip"]},
         "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "grip"]},
     }
@@ -24,7 +27,7 @@ def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 12, siz
         act = rng.uniform(-1, 1, size=(length, 4)).astype(np.float32)
         img = np.broadcast_to(((act[:, :1] + 1) * 120).astype(np.uint8)[:, :, None, None], (length, size, size, 3)).copy()
         w.add_episode(
-            {CAM: img, "observation.state": rng.normal(size=(length, 4)).astype(np.float32), "action": act},
+            {**{cam: img if i == 0 else 255 - img for i, cam in enumerate(cameras)}, "observation.state": rng.normal(size=(length, 4)).astype(np.float32), "action": act},
             task=["push the block", "open the drawer"][e % 2],
         )
     w.close()

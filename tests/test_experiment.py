@@ -96,24 +96,57 @@ def test_a_dual_row_may_set_noise_on_the_generalist_actions():
     assert cfg.policies[2].train["generalist_action_noise"] == 0.35
 
 
-def test_a_changed_default_redoes_the_rows_that_leave_it_unset_and_no_others():
-    def train_steps(edit=None) -> dict[str, tuple[str, dict]]:
-        raw = _raw()
-        if edit:
-            edit(raw)
-        return {s.labels[0]["policy"]: (s.hash, s.params["train"]) for s in Plan(parse_config(raw)).steps
-                if s.kind == "train_specialist"}
+def test_a_changed_default_changes_the_hash_of_every_step_it_affects_and_no_others(monkeypatch):
+    """A step's hash covers the values in effect: a changed default of the specialist's model
+    config (here its timestep spacing) gives every specialist training and everything downstream
+    a new directory, and leaves the data, the generalists and their caches where they were."""
+    import robodual.training.train_specialist as ts
 
-    unset = train_steps()
-    old = train_steps(lambda r: r["policy"][0]["train"].update(text_pooling="tokens"))
-    written = train_steps(lambda r: r["policy"][0]["train"].update(text_pooling="mean"))
-    # text_pooling's default is "mean" now, "tokens" before: the hash covers the value in effect
-    assert unset["specialist"] == written["specialist"] and unset["specialist"][1]["text_pooling"] == "mean"
-    # stating the old default gives the step the hash it had when that was the default
-    assert "text_pooling" not in old["specialist"][1] and old["specialist"][0] != unset["specialist"][0]
-    # a dual specialist's latents are the generalist's whatever the default: its steps are unchanged
-    assert {k: v for k, v in unset.items() if k != "specialist"} == {k: v for k, v in old.items() if k != "specialist"}
-    assert all("text_pooling" not in params for name, (_, params) in unset.items() if name != "specialist")
+    def hashes() -> dict[tuple[str, str], str]:
+        return {(s.kind, s.title): s.hash for s in Plan(parse_config(_raw())).steps}
+
+    before = hashes()
+    built = ts.specialist_config
+
+    def changed_default(*a, **kw):
+        spec = built(*a, **kw)
+        if spec.timestep_spacing == "trailing":
+            return spec
+        spec.timestep_spacing = "trailing"
+        return spec
+
+    monkeypatch.setattr(ts, "specialist_config", changed_default)
+    after = hashes()
+    assert before.keys() == after.keys()
+    changed = {k for k in before if before[k] != after[k]}
+    kinds = {k[0] for k in changed}
+    assert kinds == {"train_specialist", "eval"}, changed
+    assert all(k in changed for k in before if k[0] == "train_specialist")
+    # generalist-only evaluations read no specialist: unchanged
+    assert not any(k[0] == "eval" and k[1].startswith("eval generalist") for k in changed)
+    monkeypatch.undo()
+    # stating the value in effect is the same as leaving it unset; stating another is not
+    raw = _raw()
+    raw["policy"][0]["train"]["text_pooling"] = "mean"
+    assert {(s.kind, s.title): s.hash for s in Plan(parse_config(raw)).steps} == before
+    raw["policy"][0]["train"]["text_pooling"] = "tokens"
+    assert {(s.kind, s.title): s.hash for s in Plan(parse_config(raw)).steps} != before
+
+
+def test_an_eval_default_changes_the_eval_hashes_only(monkeypatch):
+    import robodual.evaluation.config as ec
+
+    before = {(s.kind, s.title): s.hash for s in Plan(parse_config(_raw())).steps}
+    orig = ec.EvalConfig.__init__
+
+    def init(self, *a, **kw):
+        orig(self, *a, **kw)
+        self.control_hz = 10.0  # as if its default had changed
+
+    monkeypatch.setattr(ec.EvalConfig, "__init__", init)
+    after = {(s.kind, s.title): s.hash for s in Plan(parse_config(_raw())).steps}
+    changed = {k[0] for k in before if before[k] != after[k]}
+    assert changed == {"eval"}
 
 
 def test_toml_and_yaml_give_the_same_plan(tmp_path):

@@ -270,3 +270,47 @@ def test_fine_tuning_refuses_what_does_not_fit_the_pretrained_generalist(dataset
     with pytest.raises(ValueError, match="is not in the dataset"):
         tg.build_task(ft(cameras=["nope"]), torch.device("cpu"))
     assert not (tmp_path / "ft").exists()  # nothing written for a refused start
+
+
+def test_camera_pool_fills_one_view_slot_from_every_camera(tmp_path):
+    cams = ("observation.images.top", "observation.images.side")
+    ds = write_synthetic_dataset(tmp_path / "two", cameras=cams)
+    tc = cfg(ds, tmp_path / "pool", steps=2, camera_pool=True)
+    tc.random_shift = 0
+    task = tg.build_task(tc, torch.device("cpu"))
+    assert task.policy.config.image_keys == [cams[0]]  # one slot, named after the first camera
+    batch = task.make_batch(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    assert list(batch["images"]) == [cams[0]]
+    columns = LeRobotDataset(ds).load_columns(list(cams))
+    n = len(columns[cams[0]])
+    picked = []
+    for seed in range(3):  # the sampler's frames are the first draws of the batch's generator
+        idx = np.random.default_rng(seed).integers(0, n, size=tc.batch_size)
+        b = task.make_batch(np.random.default_rng(seed), torch.Generator().manual_seed(0))
+        for row, i in zip(b["images"][cams[0]], idx):
+            match = [k for k, cam in enumerate(cams) if torch.equal(row, images_to_tensor(columns[cam][i], 16, "cpu")[0])]
+            assert len(match) == 1
+            picked.append(match[0])
+    assert set(picked) == {0, 1}  # every sample is one camera's frame, and both cameras are drawn
+    tg.train_generalist(tc, progress=False)
+
+
+def test_fine_tuning_maps_another_camera_and_image_size_onto_the_view_slot(dataset, tmp_path):
+    pre = tg.train_generalist(cfg(dataset, tmp_path / "pre", steps=2), progress=False)
+    other = write_synthetic_dataset(tmp_path / "corner", episodes=2, size=24, cameras=("observation.images.corner2",))
+    tc = GeneralistTrainConfig(dataset=str(other), out=str(tmp_path / "ft"), steps=2, batch_size=4, save_every=2,
+                               logger="none", random_shift=1, init_from=str(pre))
+    final = tg.train_generalist(tc, progress=False)
+    tuned = GeneralistPolicy.from_pretrained(final)
+    assert tuned.image_keys == ["observation.images.corner2"]
+    assert tuned.config.image_size == 16 and tuned.image_size == 24  # renders 24 px, resized to its 16
+    assert tuned.extra["camera_map"] == {"observation.images.corner2": CAM}
+    base = GeneralistPolicy.from_pretrained(pre)
+    assert {k: v.shape for k, v in tuned.generalist.state_dict().items()} == \
+        {k: v.shape for k, v in base.generalist.state_dict().items()}
+    obs = {"observation.images.corner2": np.zeros((24, 24, 3), np.uint8), "observation.state": np.zeros(4, np.float32)}
+    assert np.isfinite(tuned.select_action(obs, "push the block")).all()
+    two = write_synthetic_dataset(tmp_path / "two", episodes=2, cameras=(CAM, "observation.images.b"))
+    with pytest.raises(ValueError, match=r"1 view slot\(s\).*2 camera\(s\).*--cameras"):
+        tg.build_task(GeneralistTrainConfig(dataset=str(two), out=str(tmp_path / "x"), steps=1, logger="none",
+                                            init_from=str(pre)), torch.device("cpu"))

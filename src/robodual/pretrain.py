@@ -68,7 +68,7 @@ class PretrainPlan:
     overrides: dict = field(default_factory=dict)
     eval_tasks: list[str] = field(default_factory=lambda: [
         "button-press", "coffee-button", "plate-slide", "reach", "faucet-open", "faucet-close",
-        "drawer-open", "door-unlock", "lever-pull", "dial-turn", "handle-pull", "window-open"])
+        "door-lock", "door-unlock", "lever-pull", "dial-turn", "handle-pull", "handle-press-side"])
     eval_episodes: int = 10
     eval_seed_start: int = 100_000
     eval_max_steps: int = 300

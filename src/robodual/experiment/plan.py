@@ -1,9 +1,11 @@
 """The plan of an experiment: every step (collect, subset, train generalist, cache, train
 specialist, evaluate, bench) once, each in a directory named by a hash of its inputs.
 
-A step's hash covers its kind, its parameters, the hashes of the steps it depends on, the step
-kind's format version and robodual's version; so an unchanged step keeps its directory (and is
-skipped once done), a changed one gets a new directory, and everything downstream of it too.
+A step's hash covers its kind, its parameters as written, the values in effect once every default
+is resolved (`resolved`: the trainer's and the model's configs, the evaluation's config, the
+collector's defaults), the hashes of the steps it depends on and the step kind's format version;
+so an unchanged step keeps its directory (and is skipped once done), while a changed setting or
+a changed default gives it a new directory, and everything downstream of it too.
 How a step runs (device, threads) is not an input: a run continued on another machine reuses
 what is done. Policies that share a step (e.g. two evaluations of one training at guidance 1
 and 3) share its directory.
@@ -21,38 +23,72 @@ Layout of an experiment directory::
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from .. import __version__
-from ..training.config import UNSAVED_DEFAULTS
 from .config import ExperimentConfig, PolicySpec
 
-#: Bump a kind's version when what its step writes changes: its directories (and all downstream) are redone.
-STEP_VERSIONS = {"collect": 1, "subset": 1, "train_generalist": 1, "cache": 1, "train_specialist": 1,
-                 "eval": 1, "bench": 1}
-#: Training settings whose default changed while the kind's version stayed, with their value
-#: before (the trainer's own record, `training.config.UNSAVED_DEFAULTS`). A step's hash covers the
-#: value in effect where it differs from that one: a row that leaves the setting unset is redone
-#: under the new default, and one that states the old value keeps the directory it had when that
-#: value was the default.
-DEFAULT_CHANGES = {"train_specialist": UNSAVED_DEFAULTS["SpecialistTrainConfig"],
-                   "train_generalist": UNSAVED_DEFAULTS.get("GeneralistTrainConfig", {})}
+#: Bump a kind's version when what its step writes changes: its directories (and all downstream) are
+#: redone. Version 2: hashes cover the resolved values (`resolved`), no longer robodual's version.
+STEP_VERSIONS = {"collect": 2, "subset": 2, "train_generalist": 2, "cache": 2, "train_specialist": 2,
+                 "eval": 2, "bench": 2}
+#: How a step runs, not what it computes: left out of the resolved values a hash covers, so that a
+#: run continued on another machine (or with other paths, threads or environments) reuses it.
+HOW_TO_RUN = frozenset({"dataset", "out", "policy", "generalist", "cache", "init_from", "device", "threads",
+                        "num_envs", "logger", "frame_store", "frame_store_dir", "log_every", "save_every",
+                        "keep_checkpoints", "progress", "resume", "inference", "video_size", "video_camera"})
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"
 STEP_FILE = "step.json"
 
 
-def _with_default_changes(kind: str, params: dict, resolved) -> dict:
-    """`params` as written, with each of the kind's DEFAULT_CHANGES settings as `resolved` (the
-    trainer's config) has it where that differs from its value before the change, absent where not."""
-    out = dict(params)
-    for name, before in DEFAULT_CHANGES.get(kind, {}).items():
-        out.pop(name, None)
-        if getattr(resolved, name) != before:
-            out[name] = getattr(resolved, name)
+def _what(values: dict) -> dict:
+    """`values` without the HOW_TO_RUN fields, as JSON values."""
+    return json.loads(json.dumps({k: v for k, v in values.items() if k not in HOW_TO_RUN}, default=str))
+
+
+def function_defaults(fn) -> dict:
+    """The keyword defaults of `fn` that say what it computes (not HOW_TO_RUN)."""
+    return _what({k: p.default for k, p in inspect.signature(fn).parameters.items()
+                  if p.default is not inspect.Parameter.empty})
+
+
+def resolved_eval(params: dict) -> dict:
+    """The evaluation config an eval step runs with, every default resolved (an unset override,
+    such as the guidance scale, is the checkpoint's, which the training step's hash covers)."""
+    from ..evaluation.config import EvalConfig
+
+    p = {k: v for k, v in params.items() if k != "instructions_file"}
+    out = {}
+    if "instructions_file" in params:
+        p["instructions"] = "<file>"
+        out["instructions_file"] = params["instructions_file"]  # its content is the input, not its name
+    out["eval"] = _what(asdict(EvalConfig(policy="<policy>", out="<out>", **p)))
+    return out
+
+
+def resolved_training(train, cameras: list[str], image_size: int, pretrained: bool = False) -> dict:
+    """The values a training step runs with once every default is resolved: its trainer config
+    and, for a run from scratch, the model config the trainer builds (with placeholder shapes;
+    a fine-tuned generalist keeps its pretrained config, which the pretraining step's hash covers)."""
+    from ..training.config import GeneralistTrainConfig
+
+    out = {"train": _what(asdict(train))}
+    if pretrained:
+        return out
+    keys = [f"observation.images.{c}" for c in cameras]
+    if isinstance(train, GeneralistTrainConfig):
+        from ..training.train_generalist import generalist_config
+
+        model = generalist_config(train, keys, action_dim=1, data_size=image_size).to_dict()
+    else:
+        from ..training.train_specialist import specialist_config
+
+        model = specialist_config(train, keys, action_dim=1, proprio_dim=1, text_dim=1, data_size=image_size).to_dict()
+    out["model"] = _what(model)
     return out
 
 
@@ -76,13 +112,16 @@ class Step:
     title: str = ""
     units: float = 1.0
     labels: list[dict] = field(default_factory=list)
+    resolved: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.kind not in STEP_VERSIONS:
             raise ValueError(f"step kind must be one of {sorted(STEP_VERSIONS)}, got {self.kind!r}")
+        # the values in effect (the params as written where nothing resolves them): a row that
+        # states a default has the hash of one that leaves it unset
         self.hash = hashlib.sha256(json.dumps({
-            "kind": self.kind, "version": STEP_VERSIONS[self.kind], "robodual": __version__,
-            "params": self.params, "deps": {r: d.hash for r, d in sorted(self.deps.items())},
+            "kind": self.kind, "version": STEP_VERSIONS[self.kind], "values": self.resolved or self.params,
+            "deps": {r: d.hash for r, d in sorted(self.deps.items())},
         }, sort_keys=True, default=str).encode()).hexdigest()
 
     @property
@@ -97,8 +136,8 @@ class Step:
 
     def spec(self) -> dict:
         """What step.json holds: everything a runner needs, dependencies by directory name."""
-        return {"kind": self.kind, "hash": self.hash, "params": self.params, "title": self.title,
-                "deps": {r: d.name for r, d in self.deps.items()}}
+        return {"kind": self.kind, "hash": self.hash, "params": self.params, "resolved": self.resolved,
+                "title": self.title, "deps": {r: d.name for r, d in self.deps.items()}}
 
 
 def read_done(step_dir: Path) -> dict | None:
@@ -166,11 +205,15 @@ class Plan:
         return step
 
     def _build(self) -> None:
+        from ..envs.collect import collect as collect_fn
+        from ..training.cache_generalist import cache_generalist
+
         cfg, d = self.cfg, self.cfg.data
-        collect = self._add(Step("collect", {
-            "env": d.env, "tasks": d.tasks, "cameras": d.cameras, "image_size": d.image_size,
-            "episodes": d.episodes, "seed_start": d.seed_start, "max_episode_steps": d.max_episode_steps,
-        }, title=f"collect {d.episodes} demos x {len(d.tasks)} tasks", units=d.episodes * len(d.tasks)))
+        collect_defaults, cache_defaults = function_defaults(collect_fn), function_defaults(cache_generalist)
+        params = {"env": d.env, "tasks": d.tasks, "cameras": d.cameras, "image_size": d.image_size,
+                  "episodes": d.episodes, "seed_start": d.seed_start, "max_episode_steps": d.max_episode_steps}
+        collect = self._add(Step("collect", params, title=f"collect {d.episodes} demos x {len(d.tasks)} tasks",
+                                 units=d.episodes * len(d.tasks), resolved={**collect_defaults, **params}))
         subsets = {n: self._add(Step("subset", {"episodes": n, "seed": d.subset_seed}, {"data": collect},
                                      title=f"subset {n} demos/task", units=n * len(d.tasks)))
                    for n in d.sizes}
@@ -182,10 +225,11 @@ class Plan:
 
             pt = cfg.pretrain
             tasks = resolve_tasks(d.env, pt.tasks if isinstance(pt.tasks, str) else ",".join(pt.tasks))
-            pretrain_data = self._add(Step("collect", {
-                "env": d.env, "tasks": tasks, "cameras": d.cameras, "image_size": d.image_size,
-                "episodes": pt.episodes, "seed_start": pt.seed_start, "max_episode_steps": pt.max_episode_steps,
-            }, title=f"collect {pt.episodes} demos x {len(tasks)} tasks (pretraining)", units=pt.episodes * len(tasks)))
+            params = {"env": d.env, "tasks": tasks, "cameras": d.cameras, "image_size": d.image_size,
+                      "episodes": pt.episodes, "seed_start": pt.seed_start, "max_episode_steps": pt.max_episode_steps}
+            pretrain_data = self._add(Step("collect", params,
+                                           title=f"collect {pt.episodes} demos x {len(tasks)} tasks (pretraining)",
+                                           units=pt.episodes * len(tasks), resolved={**collect_defaults, **params}))
         by_name = {p.name: p for p in cfg.policies}
         order = sorted(cfg.policies, key=lambda p: p.kind != "generalist")  # generalists first
         for p in order:
@@ -193,15 +237,12 @@ class Plan:
                 label = {"policy": p.name, "size": n}
                 if p.pretrain is None:
                     train = p.train_config("<dataset>", "<out>")
-                # the settings as written (a default is covered by robodual's version in the hash,
-                # one changed since by DEFAULT_CHANGES)
-                params = dict(p.train)
-                if p.kind != "generalist":
-                    params = _with_default_changes("train_specialist", params, train)
+                params = dict(p.train)  # the settings as written; the hash also covers them resolved
                 if p.kind == "generalist" and p.pretrain is not None:
                     pre_cfg = p.train_config("<dataset>", "<out>", table=p.pretrain)
                     pre = self._add(Step("train_generalist", {"train": dict(p.pretrain)}, {"data": pretrain_data},
-                                         title=f"pretrain generalist {p.name}", units=pre_cfg.steps),
+                                         title=f"pretrain generalist {p.name}", units=pre_cfg.steps,
+                                         resolved=resolved_training(pre_cfg, d.cameras, d.image_size)),
                                     {"policy": p.name, "pretrain": True})
                     if not p.finetunes:  # the pretrained generalist as it is, at every size
                         trained[p.name, n] = self._add(pre, label)
@@ -209,13 +250,15 @@ class Plan:
                     ft = p.train_config("<dataset>", "<out>", init_from="<pretrained>")
                     trained[p.name, n] = self._add(Step("train_generalist", {"train": params},
                                                         {"data": subsets[n], "init": pre},
-                                                        title=f"fine-tune generalist {p.name} @ {n}",
-                                                        units=ft.steps), label)
+                                                        title=f"fine-tune generalist {p.name} @ {n}", units=ft.steps,
+                                                        resolved=resolved_training(ft, d.cameras, d.image_size,
+                                                                                   pretrained=True)), label)
                     continue
+                resolved = resolved_training(train, d.cameras, d.image_size)
                 if p.kind == "generalist":
                     trained[p.name, n] = self._add(Step("train_generalist", {"train": params}, {"data": subsets[n]},
                                                         title=f"train generalist {p.name} @ {n}",
-                                                        units=train.steps), label)
+                                                        units=train.steps, resolved=resolved), label)
                     continue
                 deps = {"data": subsets[n]}
                 if p.kind == "dual":
@@ -223,14 +266,16 @@ class Plan:
                     # one record per training phrasing only where the policy draws phrasings
                     phrasings = "all" if train.instruction_augmentation else "task"
                     key = (p.generalist, n, phrasings)
+                    cparams = {"batch_size": 32, "phrasings": phrasings}
                     cache = caches.get(key) or self._add(Step(
-                        "cache", {"batch_size": 32, "phrasings": phrasings}, {"generalist": g, "data": subsets[n]},
+                        "cache", cparams, {"generalist": g, "data": subsets[n]},
                         title=f"cache generalist {p.generalist} @ {n} ({phrasings} phrasings)",
-                        units=n * len(d.tasks)))
+                        units=n * len(d.tasks), resolved={**cache_defaults, **cparams}))
                     caches[key] = cache
                     deps.update(generalist=g, cache=cache)
                 trained[p.name, n] = self._add(Step("train_specialist", {"train": params}, deps,
-                                                    title=f"train {p.kind} {p.name} @ {n}", units=train.steps), label)
+                                                    title=f"train {p.kind} {p.name} @ {n}", units=train.steps,
+                                                    resolved=resolved), label)
         for p in cfg.policies:
             if not p.evaluate:
                 continue  # trained only, for the dual policies it conditions
@@ -277,7 +322,7 @@ class Plan:
         if e.opposite and spec != e.instructions[0]:
             params["opposite"] = True  # set only when on: the other evaluations keep their hashes
         return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",
-                    units=e.episodes * len(cfg.data.tasks))
+                    units=e.episodes * len(cfg.data.tasks), resolved=resolved_eval(params))
 
     def write(self, root: Path) -> None:
         """plan.json and config.json, and each pending step's step.json."""

@@ -32,9 +32,17 @@ def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tu
     image_keys = dataset_image_keys(ds, tc.cameras)
     if not image_keys:
         raise ValueError(f"dataset {ds.root} has no image features; the generalist needs at least one camera")
+    data_size = int(ds.features[image_keys[0]]["shape"][0])
+    cfg = generalist_config(tc, image_keys, action_dim=int(ds.features[ACTION_KEY]["shape"][0]), data_size=data_size)
+    return cfg, {"dataset": str(ds.root), "image_size": data_size}
+
+
+def generalist_config(tc: GeneralistTrainConfig, image_keys: list[str], *, action_dim: int,
+                      data_size: int) -> GeneralistConfig:
+    """The backend config of a run from scratch on data of these shapes (an experiment hashes it
+    with placeholder shapes, so that a changed default changes the hash of every run it affects)."""
     if tc.camera_pool:  # one view slot, named after the first camera, fed by all of them
         image_keys = image_keys[:1]
-    data_size = int(ds.features[image_keys[0]]["shape"][0])
     kw: dict = {}
     if tc.backend == "tiny":
         kw["image_size"] = tc.image_size or data_size
@@ -44,13 +52,12 @@ def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tu
         if getattr(tc, name) is not None:
             kw[name] = getattr(tc, name)
     kw.update(tc.overrides)
-    kw.update(action_dim=int(ds.features[ACTION_KEY]["shape"][0]), image_keys=image_keys)
+    kw.update(action_dim=action_dim, image_keys=list(image_keys))
     cls = CONFIG_CLASSES[tc.backend]
     unknown = sorted(set(kw) - {f.name for f in fields(cls)})
     if unknown:
         raise ValueError(f"generalist config: unknown fields {unknown} for backend {tc.backend!r}")
-    cfg = cls(**kw)
-    return cfg, {"dataset": str(ds.root), "image_size": data_size}
+    return cls(**kw)
 
 
 def train_generalist(tc: GeneralistTrainConfig, resume: bool = False, progress: bool = True) -> Path:

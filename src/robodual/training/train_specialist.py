@@ -29,25 +29,33 @@ def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim:
     image_keys = dataset_image_keys(ds, tc.cameras)
     if not image_keys:
         raise ValueError(f"dataset {ds.root} has no image features; the {tc.preset!r} preset needs at least one camera")
+    data_size = int(ds.features[image_keys[0]]["shape"][0])
+    spec = specialist_config(tc, image_keys, action_dim=int(ds.features[ACTION_KEY]["shape"][0]),
+                             proprio_dim=int(ds.features[STATE_KEY]["shape"][0]), text_dim=text_dim,
+                             data_size=data_size)
+    extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": data_size}
+    return SpecialistPolicyConfig(specialist=spec, text_pooling=tc.text_pooling, extra=extra)
+
+
+def specialist_config(tc: SpecialistTrainConfig, image_keys: list[str], *, action_dim: int, proprio_dim: int,
+                      text_dim: int, data_size: int):
+    """The specialist's model config for the run `tc` on data of these shapes: the preset with the
+    run's overrides (an experiment hashes it with placeholder shapes, so that a changed default
+    changes the hash of every run it affects)."""
     kwargs = {}
     if tc.preset == "cpu":
-        kwargs["image_size"] = tc.image_size or int(ds.features[image_keys[0]]["shape"][0])
+        kwargs["image_size"] = tc.image_size or data_size
     overrides = dict(tc.overrides)
     for name in ("lr", "weight_decay"):
         if getattr(tc, name) is not None:
             overrides[name] = getattr(tc, name)
-    spec = preset(
-        tc.preset, sensor_names=image_keys,
-        action_dim=int(ds.features[ACTION_KEY]["shape"][0]),
-        proprio_dim=int(ds.features[STATE_KEY]["shape"][0]),
-        latent_dim=text_dim, **kwargs, **overrides,
-    )
+    spec = preset(tc.preset, sensor_names=image_keys, action_dim=action_dim, proprio_dim=proprio_dim,
+                  latent_dim=text_dim, **kwargs, **overrides)
     if tc.preset == "paper" and tc.image_size:
         for s in spec.sensors:
             s.image_size = tc.image_size
         spec.validate()
-    extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": int(ds.features[image_keys[0]]["shape"][0])}
-    return SpecialistPolicyConfig(specialist=spec, text_pooling=tc.text_pooling, extra=extra)
+    return spec
 
 
 def train_specialist(tc: SpecialistTrainConfig, resume: bool = False, progress: bool = True) -> Path:
