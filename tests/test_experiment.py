@@ -338,9 +338,73 @@ def test_a_killed_step_is_redone_and_its_dependents_kept(tiny, tmp_path):
     ev = next(s for s in plan.steps if s.title == "eval specialist @ 2 (train)")
     shutil_rmtree(ev.directory(root) / "eval")
     (ev.directory(root) / DONE_MARKER).unlink()
-    res = run_experiment(load_config(cfg_path), root, InlineExecutor(), progress=False, report=False)
+    res = run_experiment(load_config(cfg_path), root, InlineExecutor(), progress=False, report=False, results=None)
     assert sorted(res["ran"]) == sorted([killed.name, ev.name])
     assert read_done(killed.directory(root)) and (ev.directory(root) / "eval" / "eval_info.json").is_file()
+
+
+def test_the_result_store_holds_every_result_and_a_fresh_directory_reruns_nothing(tiny, tmp_path, capsys):
+    from robodual.cli.main import main
+    from robodual.experiment.store import ResultStore, default_store
+
+    cfg_path, root, _ = tiny
+    cfg = load_config(cfg_path)
+    plan = Plan(cfg)
+    store = ResultStore(default_store(cfg.source))
+    entries = store.entries()
+    results = [s for s in plan.steps if s.kind in ("eval", "bench")]
+    assert sorted(entries) == sorted(s.name for s in results)
+    files = {p.name for p in store.root.rglob("*") if p.is_file()}
+    assert files == {"result.json", "eval_info.json", "bench.json"}  # no checkpoints, no videos
+    ev = next(s for s in results if s.title == "eval dual @ 2 (train)")
+    e = entries[ev.name]
+    assert e["hash"] == ev.hash and e["resolved"]["eval"]["episodes"] == 1
+    assert any(name.startswith("train_specialist-") for name in e["training"])  # the summaries it read
+    # a fresh directory on "another machine": every result restored, no step run, not even training
+    fresh = tmp_path / "fresh"
+    res = run_experiment(cfg, fresh, InlineExecutor(), progress=False, report=False)
+    assert res["ran"] == [] and sorted(res["restored"]) == sorted(s.name for s in results)
+    assert not any((s.directory(fresh) / "run").exists() for s in plan.steps if s.kind.startswith("train"))
+    # and the report rebuilt from the store alone shows the measured numbers
+    other = tmp_path / "report-only"
+    assert main(["experiment", "report", str(other), "--config", str(cfg_path)]) == 0
+    a, b = json.loads((root / "results.json").read_text()), json.loads((other / "results.json").read_text())
+    key = lambda r: (r["policy"], r["size"], r["instructions"], r["task"])  # noqa: E731
+    assert sorted((key(r), r["successes"], r["n"]) for r in a["success"]) == \
+        sorted((key(r), r["successes"], r["n"]) for r in b["success"])
+    assert b["missing_steps"] == [] and len(b["restored_steps"]) == len(results)
+    assert "come from the committed result store" in (other / "report.html").read_text()
+
+
+def test_a_stale_stored_result_is_reported_and_rerun_never_reused(tiny, tmp_path):
+    from robodual.experiment.store import RESULT, ResultStore
+
+    cfg_path, root, _ = tiny
+    cfg = load_config(cfg_path)
+    plan = Plan(cfg)
+    store = ResultStore(tmp_path / "store")
+    import shutil as _sh
+
+    from robodual.experiment.store import default_store
+
+    _sh.copytree(default_store(cfg.source), store.root)
+    ev = next(s for s in plan.steps if s.title == "eval specialist @ 2 (train)")
+    entry = json.loads((store.root / ev.name / RESULT).read_text())
+    entry["resolved"]["eval"]["max_steps"] = 400  # edited by hand: its values no longer give its hash
+    (store.root / ev.name / RESULT).write_text(json.dumps(entry))
+    stale = store.stale(plan)
+    assert [s["dir"] for s in stale] == [ev.name] and "no longer give its hash" in stale[0]["reason"]
+    fresh = tmp_path / "fresh"
+    res = run_experiment(cfg, fresh, InlineExecutor(), progress=False, report=True, results=store.root)
+    assert ev.name in res["ran"] and ev.name not in res["restored"]  # rerun, with the training it reads
+    assert any(n.startswith("train_specialist-") for n in res["ran"])
+    assert not any(n.startswith("train_generalist-") for n in res["ran"])  # only what the stale one needs
+    assert store.stale(plan) == []  # the rerun replaced it
+    # a changed config: the old results of that policy are stale, and storing the new one removes them
+    raw = _raw()
+    raw["eval"]["max_steps"] = 3
+    changed = Plan(parse_config(raw))
+    assert len(store.stale(changed)) == sum(1 for s in plan.steps if s.kind == "eval")
 
 
 def shutil_rmtree(p: Path) -> None:
@@ -354,16 +418,23 @@ def test_the_local_executor_runs_steps_in_processes_and_reports_failures(tiny, t
     root = copy_experiment(root, tmp_path / "exp")
     plan = Plan(load_config(cfg_path))
     sub = next(s for s in plan.steps if s.kind == "subset" and s.params["episodes"] == 1)
-    (sub.directory(root) / DONE_MARKER).unlink()
-    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False)
-    assert res["ran"] == [sub.name] and (sub.directory(root) / "log.txt").is_file()
+    ev = next(s for s in plan.steps if s.title == "eval specialist @ 1 (train)")
+    chain = [sub, ev.deps["policy"], ev]  # the subset is run because the evaluation needs it
+
+    def undo():
+        for s in chain:
+            (s.directory(root) / DONE_MARKER).unlink()
+
+    undo()
+    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False, results=None)
+    assert res["ran"] == [s.name for s in chain] and (sub.directory(root) / "log.txt").is_file()
     # a step that fails: its error line comes back, the marker stays absent
-    (sub.directory(root) / DONE_MARKER).unlink()
+    undo()
     spec = json.loads((sub.directory(root) / "step.json").read_text())
     spec["params"]["episodes"] = 5
     (sub.directory(root) / "step.json").write_text(json.dumps(spec))
     with pytest.raises(StepFailed, match="fewer than 5"):
-        run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False)
+        run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False, results=None)
     assert read_done(sub.directory(root)) is None
 
 
@@ -373,7 +444,8 @@ def test_the_local_executor_passes_num_envs_to_an_evaluation(tiny, tmp_path):
     plan = Plan(load_config(cfg_path))
     ev = next(s for s in plan.steps if s.kind == "eval")
     (ev.directory(root) / DONE_MARKER).unlink()
-    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False, num_envs=3)
+    res = run_experiment(load_config(cfg_path), root, LocalExecutor(), progress=False, report=False, num_envs=3,
+                         results=None)
     assert res["ran"] == [ev.name] and read_done(ev.directory(root))["num_envs"] == 3
     assert json.loads((ev.directory(root) / "eval" / "eval_info.json").read_text())["num_envs"] == 3
 
@@ -385,11 +457,11 @@ def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):
     cfg_path, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
     plan = Plan(load_config(cfg_path))
-    sub = next(s for s in plan.steps if s.kind == "subset" and s.params["episodes"] == 1)
-    (sub.directory(root) / DONE_MARKER).unlink()
+    ev = next(s for s in plan.steps if s.title == "eval specialist @ 1 (train)")
+    (ev.directory(root) / DONE_MARKER).unlink()
     ex = SubmititExecutor(tmp_path / "submitit", cluster="local", timeout_min=5)
-    res = run_experiment(load_config(cfg_path), root, ex, progress=False, report=False)
-    assert res["ran"] == [sub.name] and read_done(sub.directory(root))["kind"] == "subset"
+    res = run_experiment(load_config(cfg_path), root, ex, progress=False, report=False, results=None)
+    assert res["ran"] == [ev.name] and read_done(ev.directory(root))["kind"] == "eval"
     assert list((tmp_path / "submitit").iterdir())  # submitit's job files
 
 
@@ -410,7 +482,8 @@ def test_the_report_of_another_config_over_a_shared_directory(tiny, tmp_path):
     assert "dual-g5" in [p["name"] for p in results["config"]["policies"]]
     page = (other / "report.html").read_text()
     assert "1 step(s) have not finished" in page and page.count('<video class="ep"') == 4
-    assert main(["experiment", "report", str(tmp_path / "none"), "--config", str(cfg_path)]) == 2
+    # no steps and no stored results (a config elsewhere has its own, empty, store)
+    assert main(["experiment", "report", str(tmp_path / "none"), "--config", str(_write(tmp_path, raw=_raw()))]) == 2
 
 
 def test_the_report_is_self_contained(tiny):

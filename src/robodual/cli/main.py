@@ -213,24 +213,36 @@ def cmd_experiment_run(a: argparse.Namespace) -> None:
     executor = make_executor(a.executor, folder=os.path.join(a.out, "submitit"), **options)
     try:
         res = run_experiment(cfg, a.out, executor, device=a.device, threads=a.threads, report=not a.no_report,
-                             num_envs=a.num_envs, only=a.only.split(",") if a.only is not None else None)
+                             num_envs=a.num_envs, only=a.only.split(",") if a.only is not None else None,
+                             results=None if a.no_results else (a.results or "default"))
     except StepFailed as e:
         print(f"robodual: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
-    print(json.dumps({"ran": len(res["ran"]), "skipped": len(res["skipped"]), "report": res.get("report")}))
+    print(json.dumps({"ran": len(res["ran"]), "skipped": len(res["skipped"]), "restored": len(res["restored"]),
+                      "report": res.get("report")}))
 
 
 def cmd_experiment_report(a: argparse.Namespace) -> None:
     from ..experiment.report import write_report
 
-    if a.config:  # report that config's plan over the directory's steps (configs may share a directory)
+    if a.config:  # that config's plan over the directory's steps and the config's result store
         from ..experiment import load_config
         from ..experiment.plan import Plan
+        from ..experiment.runner import note_stale
+        from ..experiment.store import ResultStore, default_store
 
-        if not os.path.isdir(os.path.join(a.dir, "steps")):
-            raise FileNotFoundError(f"{a.dir} is not an experiment directory (no steps/): run robodual experiment "
-                                    "run first")
-        Plan(load_config(a.config)).write(a.dir)
+        cfg = load_config(a.config)
+        plan = Plan(cfg)
+        store_root = a.results or default_store(cfg.source)
+        store = ResultStore(store_root)
+        if not os.path.isdir(os.path.join(a.dir, "steps")) and not store.entries():
+            raise FileNotFoundError(f"{a.dir} is not an experiment directory (no steps/) and the result store "
+                                    f"{store_root} holds no results: run robodual experiment run first")
+        plan.write(a.dir)
+        restored = store.restore(plan, a.dir)
+        note_stale(store, plan, a.dir)
+        if restored:
+            print(f"{len(restored)} result(s) from the result store {store_root}")
     print(f"report written to {write_report(a.dir)}")
 
 
@@ -388,15 +400,23 @@ def build_parser() -> argparse.ArgumentParser:
     xr.add_argument("--num-envs", type=int, default=None,
                     help="environments each evaluation steps together (overrides experiment.num_envs)")
     xr.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    xr.add_argument("--results", default=None, metavar="DIR",
+                    help="the result store: finished evaluations are kept there (small, to commit) and reused by "
+                         "hash (default: results/<config name>/ beside the config file)")
+    xr.add_argument("--no-results", action="store_true", help="use no result store")
     xr.add_argument("--only", default=None, metavar="NAME,...",
                     help="run only what these policies (or bench) need: their training, evaluation and the steps "
                          "those read from, in the whole config's step directories (a later full run reuses them)")
     xr.set_defaults(fn=cmd_experiment_run)
-    xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps")
-    xrep.add_argument("dir", help="an experiment directory")
+    xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps "
+                                          "(with --config, also from the config's committed result store)")
+    xrep.add_argument("dir", help="an experiment directory (with --config, any directory: the report is then "
+                                  "rebuilt from the result store alone on a machine that ran nothing)")
     xrep.add_argument("--config", default=None,
                       help="report this config's policies (default: the last config run in DIR); configs run "
                            "into one DIR share their common steps")
+    xrep.add_argument("--results", default=None, metavar="DIR",
+                      help="with --config: the result store (default: results/<config name>/ beside the config)")
     xrep.set_defaults(fn=cmd_experiment_report)
     return p
 

@@ -346,6 +346,14 @@ def render_html(res: dict, root: Path) -> str:
     body = "".join(f'<section id="s{i}"><h2>{html.escape(t)}</h2>{b}</section>' for i, (t, b) in enumerate(sections))
     note = (f'<p class="no">{len(res["missing_steps"])} step(s) have not finished; their results are missing.</p>'
             if res["missing_steps"] else "")
+    if res.get("restored_steps"):
+        note += (f'<p class="na">{len(res["restored_steps"])} result(s) come from the committed result store '
+                 "(measured earlier, possibly on another machine; see Machine and cost).</p>")
+    if res.get("stale_results"):
+        items = "".join(f"<li>{html.escape(str(s['title']))} ({html.escape(s['dir'])}): {html.escape(s['reason'])}</li>"
+                        for s in res["stale_results"])
+        note += (f'<p class="no">{len(res["stale_results"])} stored result(s) are stale and were not used; '
+                 f"they are rerun:</p><ul>{items}</ul>")
     if res.get("only"):
         note += (f'<p class="na">The last run was limited to {html.escape(", ".join(res["only"]))} (--only) and '
                  "what they need; the report shows every step of the config that has finished.</p>")

@@ -60,10 +60,12 @@ def gather(root: Path) -> dict:
     for s in plan["steps"]:
         done = read_done(steps_root / s["dir"])
         if done is None:
-            missing.append(s["dir"])
+            if s["kind"] in ("eval", "bench"):  # a result; training steps are done only where needed
+                missing.append(s["dir"])
             continue
         steps.append({"dir": s["dir"], "kind": s["kind"], "title": s["title"], "elapsed_s": done["elapsed_s"],
-                      "cpu_s": done["cpu_s"], "device": done.get("device"), "threads": done.get("threads")})
+                      "cpu_s": done["cpu_s"], "device": done.get("device"), "threads": done.get("threads"),
+                      "from_store": bool(done.get("from_store"))})
         if s["kind"] == "eval":
             info_path = steps_root / done["outputs"]["eval_info"]
             info = _load_json(info_path)
@@ -108,6 +110,8 @@ def gather(root: Path) -> dict:
         "sizes": config["data"]["sizes"], "tasks": _task_order(success),
         "instructions": config["eval"]["instructions"], "success": success, "opposite": opposite, "bench": bench,
         "episodes": episodes,
+        "restored_steps": [s["dir"] for s in steps if s.get("from_store")],
+        "stale_results": _load_json(root / "stale_results.json")["stale"] if (root / "stale_results.json").is_file() else [],
     }
     res["claims"] = claims(res)
     return res

@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from .config import ExperimentConfig
 from .executor import Executor, InlineExecutor, Job, StepFailed
 from .plan import Plan, Step, read_done
+from .store import STALE_FILE, ResultStore, default_store, needed_steps
 
 
 def validate(cfg: ExperimentConfig) -> None:
@@ -79,19 +80,26 @@ def plan_table(plan: Plan, root: Path, rates: Rates) -> str:
 
 
 def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device: str = "auto",
-             threads: int | None = None, progress: bool = True, poll_s: float = 0.5, num_envs: int = 1) -> dict:
-    """Run every step of `plan` that is not done; returns {"ran": [names], "skipped": [names]}.
+             threads: int | None = None, progress: bool = True, poll_s: float = 0.5, num_envs: int = 1,
+             store: ResultStore | None = None) -> dict:
+    """Run the steps of `plan` that some unfinished result needs (`store.needed_steps`); returns
+    {"ran": [names], "skipped": [names], "restored": [names]}.
 
-    Steps run as soon as their dependencies are done, at most `executor.max_parallel` at once. A
-    failed step stops the run (steps already running finish) with StepFailed."""
+    With a result store, stored results of the plan's hashes are restored first (those steps are
+    done), and each evaluation or benchmark is stored as it finishes. Steps run as soon as their
+    dependencies are done, at most `executor.max_parallel` at once. A failed step stops the run
+    (steps already running finish) with StepFailed."""
     root = Path(root)
     executor = executor or InlineExecutor()
     plan.write(root)
+    restored = store.restore(plan, root) if store is not None else []
     rates = Rates(plan, root)
     out = sys.stderr
     if progress:
         print(plan_table(plan, root, rates), file=out, flush=True)
-    pending = [s for s in plan.steps if not s.is_done(root)]
+        if restored:
+            print(f"{len(restored)} result(s) restored from the result store {store.root}", file=out, flush=True)
+    pending = needed_steps(plan, root)
     skipped = [s.name for s in plan.steps if s not in pending]
     ran: list[str] = []
     running: dict[str, tuple[Step, Job, float]] = {}
@@ -127,6 +135,8 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
                     continue
                 rates.add(s, done)
                 ran.append(name)
+                if store is not None:
+                    store.save(s, root)
                 bar.update(1)
                 bar.write(f"done     {s.title}  in {_fmt_s(done['elapsed_s'])} (CPU {_fmt_s(done['cpu_s'])})")
             if running:
@@ -145,31 +155,46 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
         bar.close()
     if failure:
         raise StepFailed(failure)
-    return {"ran": ran, "skipped": skipped}
+    return {"ran": ran, "skipped": skipped, "restored": restored}
 
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, executor: Executor | None = None, *,
                    device: str | None = None, threads: int | None = None, progress: bool = True,
-                   report: bool = True, num_envs: int | None = None, only: list[str] | None = None) -> dict:
+                   report: bool = True, num_envs: int | None = None, only: list[str] | None = None,
+                   results: str | Path | None = "default") -> dict:
     """Validate, plan, run, and (by default) write results.json and report.html. `only`: run just
-    what these policies need (`Plan.select`; None: the whole plan)."""
+    what these policies need (`Plan.select`; None: the whole plan). `results`: the result store
+    ("default": `store.default_store`, beside the config file; None: none)."""
     validate(cfg)
     plan = Plan(cfg)
     if only is not None:
         plan.select(only)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    store_root = default_store(cfg.source) if results == "default" else results
+    store = ResultStore(store_root) if store_root is not None else None
     try:
         res = run_plan(plan, root, executor, device=device or cfg.run.device,
                        threads=threads if threads is not None else cfg.run.threads, progress=progress,
-                       num_envs=num_envs if num_envs is not None else cfg.run.num_envs)
+                       num_envs=num_envs if num_envs is not None else cfg.run.num_envs, store=store)
     finally:
+        full = Plan(cfg)
         if only is not None:  # the report covers the whole config, also after a failed or killed run
-            full = Plan(cfg)
             full.only = plan.only
             full.write(root)
+        if store is not None:
+            note_stale(store, full, root)
     if report:
         from .report import write_report
 
         res["report"] = str(write_report(root))
     return res
+
+
+def note_stale(store: ResultStore, plan: Plan, root: Path) -> list[dict]:
+    """Write DIR/stale_results.json: the store's results the plan does not use (the report lists them)."""
+    from ..atomic import atomic_write_json
+
+    stale = store.stale(plan)
+    atomic_write_json({"store": str(store.root), "stale": stale}, Path(root) / STALE_FILE)
+    return stale
