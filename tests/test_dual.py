@@ -269,6 +269,27 @@ def test_the_staleness_limit_defaults_to_what_training_covered(dual):
         make_runtime(p, "sync", staleness_limit=trained + 1)
 
 
+def test_a_checkpoint_trained_without_latency_pairs_is_refused_by_default_and_acts_with_a_limit(dual):
+    """latency_max = 0 (the no-latency-augmentation ablation): its default staleness limit, 0,
+    is below what an asynchronous channel can deliver (1 tick), so every tick but the first would
+    hold. The runtime refuses it, naming the flag; with a limit it acts on every tick."""
+    from robodual.runtime import StaleGeneralistError
+
+    p = from_pretrained(dual["dual"])
+    p.specialist.config.latency_max = 0  # as a checkpoint trained with latency_max = 0 records it
+    with pytest.raises(ValueError, match=r"latency_max 0 ticks.*at least 1 tick\(s\) old.*--staleness-limit"):
+        make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.12)
+    with pytest.warns(UserWarning, match="beyond what the specialist was trained on"):
+        rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.12, staleness_limit=5)
+    held = 0
+    for i in range(30):
+        try:
+            assert np.isfinite(rt.step(obs(i), "push the block")).all()
+        except StaleGeneralistError:
+            held += 1
+    assert held == 0 and max(r.age for r in rt.records) == 5  # 0.12 s at 20 Hz: outputs 3-5 ticks old
+
+
 def test_switching_the_instruction_drops_old_outputs_and_aggregation(dual):
     p = from_pretrained(dual["dual"])
     rt = make_runtime(p, "simulated", control_hz=20, generalist_latency_s=0.12, staleness_limit=100)

@@ -356,6 +356,10 @@ class PolicySpec:
         if self.staleness_limit is not None and (self.kind != "dual" or not _is_int(self.staleness_limit)
                                                  or self.staleness_limit <= 0):
             _fail(w, "staleness_limit", "an integer > 0 ticks, for a dual policy", self.staleness_limit)
+        if self.kind == "dual" and self.train.get("latency_max") == 0 and self.staleness_limit is None:
+            # its default limit, 0, would hold every tick on an asynchronous runtime (the runtime refuses it)
+            _fail(w, "staleness_limit", "set for a dual policy trained with latency_max = 0 (e.g. 8, k_g: the "
+                  "generalist's outputs are at least 1 tick old on an asynchronous runtime)", self.staleness_limit)
         if not isinstance(self.evaluate, bool):
             _fail(w, "evaluate", "true or false", self.evaluate)
         if not isinstance(self.train, dict):

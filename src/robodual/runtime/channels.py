@@ -27,6 +27,10 @@ class GeneralistResult:
 
 
 class GeneralistChannel(Protocol):
+    #: the youngest age in ticks its outputs have after an episode's first tick (a staleness
+    #: limit below it would hold every tick but the first)
+    min_age: int
+
     events: list[WorkerEvent]
 
     @property
@@ -63,6 +67,8 @@ class SimulatedChannel:
     #: the generalist computes inside submit (on simulated time it would run beside control), so
     #: the runtime leaves that time out of the tick's work
     inline = True
+    #: the youngest output it delivers after an episode's first tick is one tick old
+    min_age = 1
 
     def __init__(self, generalist, period_s: float, latency_s: float | None = None, latency_scale: float = 1.0):
         if period_s <= 0:
@@ -114,6 +120,9 @@ class SyncChannel:
         if every < 1:
             raise ValueError(f"generalist_every must be >= 1 tick, got {every}")
         self.generalist, self.every = generalist, int(every)
+        # the output of a call tick is fresh (age 0) and serves the `every` ticks up to the next
+        # call, ages 0 .. every - 1: a limit below every - 1 holds the later ticks of each cycle
+        self.min_age = 0
         self.events: list[WorkerEvent] = []
         self._ready: GeneralistResult | None = None
         self._last_tick: int | None = None

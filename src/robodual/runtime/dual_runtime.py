@@ -62,6 +62,16 @@ class DualRuntime:
         self.staleness_limit = int(staleness_limit if staleness_limit is not None else default)
         if self.staleness_limit < 0:
             raise ValueError(f"staleness_limit must be >= 0 ticks, got {self.staleness_limit}")
+        floor = int(getattr(channel, "min_age", 0))
+        if staleness_limit is None and self.staleness_limit < floor:
+            # e.g. latency_max = 0 (trained without latency-aware pairs) on an asynchronous channel:
+            # the default limit would hold the robot on every tick but the first
+            raise ValueError(
+                f"the specialist was trained with latency_max {self.staleness_limit} ticks, the default staleness "
+                f"limit, but this runtime's generalist outputs are at least {floor} tick(s) old "
+                f"({type(channel).__name__}): every tick would hold. Give a staleness limit of at least {floor} "
+                f"(--staleness-limit; e.g. {max(floor, self.k_g)}) to run it on older outputs than it was trained on, or "
+                f"train with latency_max >= {floor}")
         if trained is not None and self.staleness_limit > int(trained):
             warnings.warn(
                 f"staleness limit {self.staleness_limit} ticks is beyond what the specialist was trained on "

@@ -85,6 +85,9 @@ def _child_main(conn, spec: WorkerSpec) -> None:
 class ProcessWorker:
     """A `GeneralistChannel` backed by a worker process, restarted after a crash or hang."""
 
+    #: an output computed from tick t's observation arrives at tick t + 1 at the earliest
+    min_age = 1
+
     def __init__(self, spec: WorkerSpec, *, hang_timeout_s: float = 30.0, startup_timeout_s: float = 600.0,
                  max_startup_failures: int = 3, standby: bool = False):
         """standby: keep a second, loaded worker ready to take over at once after a fault
