@@ -541,3 +541,24 @@ def test_task_envs_checks_the_policy_and_closes_every_env_on_any_exit(monkeypatc
         with rollout.task_envs(wrong, "metaworld", "drawer-open", 2, seed=0):
             pytest.fail("the body must not run for an incompatible policy")
     assert len(made) == 2 and all(e.closed for e in made)
+
+
+def test_evaluation_seeds_that_collected_training_demonstrations_are_refused(tmp_path):
+    import json as _json
+
+    from helpers import write_synthetic_dataset
+    from robodual.evaluation.config import EvalConfig, run_eval
+    from robodual.training.config import SpecialistTrainConfig
+    from robodual.training.train_specialist import train_specialist
+
+    ds = write_synthetic_dataset(tmp_path / "ds", episodes=2)
+    # as collect() records it: the seeds of the committed episodes and the failed attempts
+    (ds / "meta" / "robodual_collection.json").write_text(_json.dumps(
+        {"per_task": {"drawer-open": {"seeds": [0, 1, 3], "failed_seeds": [2], "next_seed": 4}}}))
+    run = train_specialist(SpecialistTrainConfig(dataset=str(ds), out=str(tmp_path / "spec"), steps=1, batch_size=2,
+                                                 save_every=1, logger="none", random_shift=0,
+                                                 overrides={"layers": 1, "width": 32, "heads": 2}), progress=False)
+    with pytest.raises(ValueError, match=r"seeds 2-5 overlap the seeds 0-3 that collected the 'drawer-open' "
+                                         r"demonstrations of .* in 2-3"):
+        run_eval(EvalConfig(policy=str(run), tasks="drawer-open", out=str(tmp_path / "ev"), episodes=4, seeds="2-5"))
+    assert not (tmp_path / "ev").exists()  # refused before anything ran

@@ -78,6 +78,7 @@ def tiny(tmp_path_factory):
      "generalist_action_noise must be 0 without a generalist"),
     (lambda r: r["policy"][2]["train"].update(generalist_action_noise=-1), "policy 'dual': train config: "
      "generalist_action_noise must be a finite number >= 0"),
+    (lambda r: r["eval"].update(seed_start=1), "eval seeds 1-1 overlap the data collection seeds 0-1"),
     (lambda r: r["policy"][2]["train"].update(latency_max=0), "staleness_limit must be set for a dual policy trained "
      "with latency_max = 0"),
     (lambda r: r["policy"][2]["train"].update(text_pooling="mean"), "policy 'dual': train config: text_pooling must "

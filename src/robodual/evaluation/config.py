@@ -128,6 +128,59 @@ class EvalConfig:
                 "staleness_limit": self.staleness_limit, "generalist_every": self.generalist_every}
 
 
+def training_datasets(policy) -> list[str]:
+    """The dataset directories a policy's checkpoints record they trained on (its own, and a dual
+    policy's specialist's)."""
+    out = []
+    for p in (policy, getattr(policy, "specialist", None)):
+        extra = getattr(p, "extra", None)
+        if extra is None:
+            extra = getattr(getattr(p, "config", None), "extra", None) or {}
+        d = extra.get("dataset") if isinstance(extra, dict) else None
+        if d and d not in out:
+            out.append(d)
+    return out
+
+
+def _ranges(seeds: list[int]) -> str:
+    seeds = sorted(set(seeds))
+    parts, start = [], None
+    for i, s in enumerate(seeds):
+        if start is None:
+            start = s
+        if i + 1 == len(seeds) or seeds[i + 1] != s + 1:
+            parts.append(str(start) if start == s else f"{start}-{s}")
+            start = None
+    return ",".join(parts)
+
+
+def check_unseen_seeds(policy, tasks: list[str], seeds: list[int]) -> None:
+    """Refuse evaluation seeds that collected a demonstration the policy trained on (a task's
+    tried seeds, successful or not, in its dataset's meta/robodual_collection.json), naming both
+    ranges. A dataset that is no longer there, or was not written by `collect`, is not checked."""
+    from pathlib import Path
+
+    from ..data.lerobot.layout import read_extra
+    from ..envs.collect import COLLECTION_META
+
+    for d in training_datasets(policy):
+        if not Path(d).is_dir():
+            continue
+        meta = read_extra(Path(d), COLLECTION_META) or {}
+        for task in tasks:
+            entry = (meta.get("per_task") or {}).get(task)
+            if not entry:
+                continue
+            used = set(entry.get("seeds", [])) | set(entry.get("failed_seeds", []))
+            clash = used & set(seeds)
+            if clash:
+                raise ValueError(
+                    f"eval config: seeds {_ranges(seeds)} overlap the seeds {_ranges(list(used))} that collected "
+                    f"the {task!r} demonstrations of {d} (which the policy trained on) in {_ranges(list(clash))}; "
+                    "evaluate on seeds collection never used (the default starts at "
+                    f"{DEFAULT_EVAL_SEED_START})")
+
+
 def run_eval(cfg: EvalConfig) -> dict:
     """Load the policy, wrap a dual one in its runtime, evaluate; returns eval_info."""
     from ..envs import resolve_tasks
@@ -149,6 +202,7 @@ def run_eval(cfg: EvalConfig) -> dict:
             raise ValueError(f"--opposite: none of {tasks} shares its scene with an opposite task "
                              "(drawer, door, window open/close)")
     policy = from_pretrained(cfg.policy, device=cfg.device)
+    check_unseen_seeds(policy, tasks, seeds)
     if cfg.guidance_scale is not None:
         policy.set_guidance_scale(cfg.guidance_scale)
     specialist = getattr(policy, "specialist", policy)  # a dual policy's, or the specialist itself

@@ -494,7 +494,7 @@ def parse_config(raw: dict, source: str | None = None) -> ExperimentConfig:
     policies = raw.get("policy")
     if not isinstance(policies, list) or not policies:
         raise ValueError("experiment config: at least one [[policy]] is required")
-    return ExperimentConfig(
+    cfg = ExperimentConfig(
         run=_build(RunSettings, raw.get("experiment"), "experiment."),
         data=_build(DataSpec, raw.get("data"), "data."),
         eval=_build(EvalSpec, raw.get("eval"), "eval."),
@@ -503,6 +503,23 @@ def parse_config(raw: dict, source: str | None = None) -> ExperimentConfig:
         source=source,
         pretrain=None if raw.get("pretrain") is None else _build(PretrainSpec, raw.get("pretrain"), "pretrain."),
     )
+    _check_seed_ranges(cfg)
+    return cfg
+
+
+def _check_seed_ranges(cfg: ExperimentConfig) -> None:
+    """Evaluation seeds apart from every collection's first seeds (collection goes on past
+    `episodes` only over failed attempts; evaluation checks the exact seeds again at run time)."""
+    e = cfg.eval
+    ev = (e.seed_start, e.seed_start + e.episodes - 1)
+    spans = [("data", cfg.data.seed_start, cfg.data.episodes)]
+    if cfg.pretrain is not None:
+        spans.append(("pretrain", cfg.pretrain.seed_start, cfg.pretrain.episodes))
+    for name, start, n in spans:
+        lo, hi = start, start + n - 1
+        if lo <= ev[1] and ev[0] <= hi:
+            raise ValueError(f"experiment config: eval seeds {ev[0]}-{ev[1]} overlap the {name} collection seeds "
+                             f"{lo}-{hi}; move eval.seed_start or {name}.seed_start")
 
 
 def load_config(path: str | Path) -> ExperimentConfig:

@@ -89,6 +89,7 @@ def run_subset(sd: Path, params: dict, deps: dict, device: str, threads: int | N
     reuses the collected dataset."""
     from ..data import LeRobotDataset, LeRobotDatasetWriter
     from ..data.lerobot.reader import PHRASINGS_META
+    from ..envs.collect import COLLECTION_META
     from ..data.lerobot.schema import DEFAULT_FEATURES
 
     src_path = _output(sd.parent, deps["data"], "dataset")
@@ -108,6 +109,9 @@ def run_subset(sd: Path, params: dict, deps: dict, device: str, threads: int | N
         phrasings = src.read_extra(PHRASINGS_META)
         if phrasings is not None:
             w.write_extra(PHRASINGS_META, phrasings)
+        collection = src.read_extra(COLLECTION_META)
+        if collection is not None:  # the seeds collection used, which evaluation must not reuse
+            w.write_extra(COLLECTION_META, collection)
         w.close()
     return {"dataset": sd / "dataset", "episodes": chosen}
 
