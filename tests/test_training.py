@@ -235,3 +235,25 @@ def _saved_config(dataset, tmp_path) -> dict:
     if not run.exists():
         ts.train_specialist(cfg(dataset, run, steps=2), progress=False)
     return json.loads((latest_checkpoint(run) / "pretrained_model" / "config.json").read_text())
+
+
+def test_a_run_started_with_relative_paths_resumes_from_anywhere_and_records_where_it_is(dataset, tmp_path,
+                                                                                         monkeypatch):
+    import json
+    import shutil
+
+    work = tmp_path / "work"
+    work.mkdir()
+    shutil.copytree(dataset, work / "data")
+    monkeypatch.chdir(work)
+    ts.train_specialist(cfg("data", "run", steps=2), progress=False)
+    saved = json.loads((work / "run" / "train_config.json").read_text())
+    assert saved["dataset"] == str(work / "data") and saved["out"] == str(work / "run")  # resolved
+    # moved, and resumed from another directory with the dataset given again (it wins)
+    shutil.move(str(work / "run"), str(tmp_path / "moved"))
+    shutil.move(str(work / "data"), str(tmp_path / "data2"))
+    monkeypatch.chdir(tmp_path)
+    ts.train_specialist(cfg(str(tmp_path / "data2"), "moved", steps=4), resume=True, progress=False)
+    saved = json.loads((tmp_path / "moved" / "train_config.json").read_text())
+    assert saved["dataset"] == str(tmp_path / "data2") and saved["out"] == str(tmp_path / "moved")
+    assert latest_checkpoint(tmp_path / "moved").name == "step-0000004"

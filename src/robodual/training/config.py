@@ -8,6 +8,7 @@ Optimiser hyper-parameters have one default each, in the model's own config
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
@@ -124,6 +125,26 @@ class TrainConfig:
         if self.cameras is not None:
             _check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras),
                    "cameras", "a list of camera names", self.cameras)
+
+    #: fields that name files or directories: saved resolved (absolute), so that a run resumed
+    #: from another working directory finds them; on --resume a path given again wins
+    PATH_FIELDS = ("dataset", "out", "frame_store_dir", "generalist", "cache", "init_from")
+
+    def with_resolved_paths(self, given: "TrainConfig | None" = None) -> "TrainConfig":
+        """This config with every path field absolute; with `given` (this invocation's config on
+        --resume), each path field `given` sets replaces the saved one. A shipped policy's name
+        (init_from = "tiny-mt50") stays a name."""
+        from ..policies.shipped import is_name
+
+        out = copy.copy(self)
+        for name in self.PATH_FIELDS:
+            if not hasattr(out, name):
+                continue
+            value = getattr(given, name) if given is not None and getattr(given, name, None) is not None else getattr(out, name)
+            if value is not None and not (name in ("generalist", "init_from") and is_name(value)):
+                value = str(Path(value).expanduser().resolve())
+            setattr(out, name, value)
+        return out
 
     @property
     def effective_warmup(self) -> int:

@@ -84,18 +84,20 @@ def resolve_run(tc: TrainConfig, resume: bool) -> tuple[TrainConfig, Path | None
     """The config to train with and the checkpoint to resume from; writes nothing.
 
     On --resume the run's saved config is used, with this invocation's `out` (the run may have
-    been moved), `steps` (a run may be extended, never shortened), `threads` and `device`."""
+    been moved), paths (`TrainConfig.PATH_FIELDS`: a path given again wins over the saved one),
+    `steps` (a run may be extended, never shortened), `threads` and `device`. Paths are resolved
+    (absolute)."""
     run = Path(tc.out)
     cfg_file = run / "train_config.json"
     ckpt = latest_checkpoint(run) if run.exists() else None
     if not resume:
         if cfg_file.exists() or ckpt is not None:
             raise FileExistsError(f"run directory {run} already holds a run; pass --resume to continue it or choose another --out")
-        return tc, None
+        return tc.with_resolved_paths(), None
     if not cfg_file.exists():
         raise FileNotFoundError(f"--resume: {run} holds no run (no train_config.json)")
-    saved = type(tc).load(cfg_file)
-    saved.out, saved.steps, saved.threads, saved.device = str(run), tc.steps, tc.threads, tc.device
+    saved = type(tc).load(cfg_file).with_resolved_paths(tc)
+    saved.steps, saved.threads, saved.device = tc.steps, tc.threads, tc.device
     if ckpt is not None and step_of(ckpt) > tc.steps:
         raise ValueError(f"--resume: run {run} has already trained {step_of(ckpt)} steps; --steps must be at least "
                          f"that (got {tc.steps})")
@@ -160,8 +162,7 @@ def train_loop(tc: TrainConfig, info: DistInfo, task: TrainTask, ckpt: Path | No
     if info.is_main:
         run.mkdir(parents=True, exist_ok=True)
         remove_orphans(run)
-        if ckpt is None:
-            atomic_write_text(run / "train_config.json", tc.to_json())
+        atomic_write_text(run / "train_config.json", tc.to_json())  # a resumed (or moved) run: where it is now
     info.barrier()
     train_model = DDP(model) if info.enabled else model
     model.train()
