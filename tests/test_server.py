@@ -582,3 +582,18 @@ def test_malformed_arrays_cannot_overflow_or_crash(server):
             assert r["type"] == "error" and "malformed array" in r["message"], shape
         assert call({"type": "reset", "instruction": "push the block"})["type"] == "ok"
         assert call({"type": "obs", "obs": robot_obs(np.random.default_rng(0))})["type"] == "action"
+
+
+def test_an_unbounded_state_margin_warms_up_and_serves(dual):
+    """--state-margin inf (documented: finite states only): the warm-up's state is the middle of
+    the training data's range, not of the unbounded accepted one ((-inf + inf) / 2 = NaN)."""
+    from robodual.runtime import make_runtime
+    from robodual.server.server import PolicyStepper
+
+    policy = from_pretrained(dual["dual"])
+    stepper = PolicyStepper(policy, make_runtime(policy, "sync"), state_margin=math.inf)
+    stepper.warm_up()
+    assert stepper.spec["state_range"][0] == [-math.inf] * 4
+    obs = {CAM: np.zeros((16, 16, 3), np.uint8), STATE: np.full(4, 1e30, np.float32)}
+    reply = stepper.step(stepper.validate(obs), "push the block")
+    assert reply["type"] == "action" and np.isfinite(reply["action"]).all()

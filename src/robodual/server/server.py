@@ -121,8 +121,10 @@ class PolicyStepper:
         encoder, the generalist worker's first output) loads now, not on the robot's first tick."""
         obs = {k: np.zeros((self.image_size, self.image_size, 3), np.uint8) for k in self.spec["image_keys"]}
         if self.spec["proprio_dim"] is not None:
-            rng = self.spec["state_range"]
-            mid = (np.asarray(rng[0]) + np.asarray(rng[1])) / 2 if rng else np.zeros(self.spec["proprio_dim"])
+            # the middle of the training data's range (not of the accepted range, which is
+            # unbounded with state_margin = inf)
+            rng = guard.state_bounds(self.policy, 0.0)
+            mid = (rng[0] + rng[1]) / 2 if rng is not None else np.zeros(self.spec["proprio_dim"])
             obs[self.state_key] = mid.astype(np.float32)
         self.reset("warm up")
         try:
