@@ -68,7 +68,9 @@ def start_server(policy_path, **kw) -> PolicyServer:
     policy = from_pretrained(policy_path)
     runtime = make_runtime(policy, "sync", generalist_every=2)
     stepper_kw = {k: kw.pop(k) for k in ("state_margin", "max_instruction_chars") if k in kw}
-    return PolicyServer(PolicyStepper(policy, runtime, **stepper_kw), port=0, **kw).start()
+    stepper = PolicyStepper(policy, runtime, **stepper_kw)
+    stepper.warm_up()  # as `robodual serve` does: the first request must not load the model
+    return PolicyServer(stepper, port=0, **kw).start()
 
 
 def valid_obs(spec, rng) -> dict:
@@ -171,15 +173,29 @@ def bench_fuzz(policy_path, n: int, seed: int = 0) -> dict:
     srv = start_server(policy_path, token=TOKEN)
     rng = np.random.default_rng(seed)
     replies, hangs, reconnects, nan_sent, valid_ok, valid_bad = Counter(), 0, 0, 0, 0, 0
+    refused_sessions = Counter()  # a new session's hello answered without a spec (e.g. "busy"), by reply type
     t0 = time.monotonic()
 
-    def session():
-        ws = connect(srv.url, open_timeout=10, max_size=None).__enter__()  # closed with ws.close()
-        ws.send(pack({"type": "hello", "token": TOKEN, "protocol": 1}))
-        spec = unpack(ws.recv(timeout=REPLY_TIMEOUT_S))["spec"]
-        ws.send(pack({"type": "reset", "instruction": "push the block"}))
-        unpack(ws.recv(timeout=REPLY_TIMEOUT_S))
-        return ws, spec
+    def session(attempts: int = 50):
+        """A new session; a hello answered without a spec (the server is still busy with the old
+        connection) is counted and retried, never a crash."""
+        for _ in range(attempts):
+            ws = connect(srv.url, open_timeout=10, max_size=None).__enter__()  # closed with ws.close()
+            try:
+                ws.send(pack({"type": "hello", "token": TOKEN, "protocol": 1}))
+                r = unpack(ws.recv(timeout=REPLY_TIMEOUT_S))
+                if isinstance(r, dict) and "spec" in r:
+                    ws.send(pack({"type": "reset", "instruction": "push the block"}))
+                    unpack(ws.recv(timeout=REPLY_TIMEOUT_S))
+                    return ws, r["spec"]
+                refused_sessions[r.get("type", "?") if isinstance(r, dict) else "?"] += 1
+            except TimeoutError:
+                refused_sessions["timeout"] += 1
+            except Exception:
+                refused_sessions["closed"] += 1
+            ws.close()
+            time.sleep(0.2)
+        raise RuntimeError(f"no session in {attempts} attempts: {dict(refused_sessions)}")
 
     ws, spec = session()
     try:
@@ -200,8 +216,9 @@ def bench_fuzz(policy_path, n: int, seed: int = 0) -> dict:
                 ws, spec = session()
                 reconnects += 1
                 continue
-            replies[r["type"]] += 1
-            if r["type"] == "action":
+            kind = r.get("type", "?") if isinstance(r, dict) else "?"
+            replies[kind] += 1
+            if kind == "action":
                 finite = bool(np.isfinite(r["action"]).all())
                 nan_sent += not finite
                 if valid:
@@ -217,6 +234,7 @@ def bench_fuzz(policy_path, n: int, seed: int = 0) -> dict:
     srv.stop()
     return {"requests": n, "replies": dict(replies), "hangs": hangs, "reconnects": reconnects,
             "valid_requests_answered_with_actions": valid_ok, "valid_requests_refused": valid_bad,
+            "sessions_refused": dict(refused_sessions),
             "server_crashes": int(not alive), "survived": survived, "nan_actions_sent": nan_sent,
             "seconds": round(time.monotonic() - t0, 1)}
 
