@@ -108,6 +108,23 @@ def test_changed_weights_are_exported_again():
     assert (got - ref).abs().max() < TOL_GUIDED
 
 
+def test_a_model_that_has_sampled_through_ort_can_be_copied_and_pickled():
+    """The sessions stay with their model: `copy.deepcopy` (as export does) and pickling work
+    after an ort call, and the copy starts without sessions."""
+    import copy
+    import pickle
+
+    model = model_of()
+    cond = make_cond(B=1, L=5)
+    _, got = both(model, cond, 1.0)
+    assert sessions(model) == 1
+    twin = copy.deepcopy(model)
+    assert sessions(twin) == 0 and sessions(model) == 1
+    _, again = both(twin, cond, 1.0)
+    assert torch.equal(again, got)
+    assert sessions(pickle.loads(pickle.dumps(model))) == 0
+
+
 def test_auto_takes_the_graph_on_cpu_float32_and_fast_otherwise():
     model = model_of()
     sched = make_scheduler(model.cfg)

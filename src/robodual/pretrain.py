@@ -21,9 +21,15 @@ collection from its bookkeeping, the training from its last checkpoint).
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+#: Where the recipe runs by default: outside any work tree, so that it outlives a checkout.
+DEFAULT_ROOT = Path("~/.cache/robodual/pretrain").expanduser()
+#: In the repository: one resumable checkpoint per recipe (`export_resume_state`), overwritten.
+RESUME_ROOT = Path(__file__).resolve().parents[2] / "pretraining"
 
 #: The target tasks of the claims experiments and the quickstart: held out of pretraining, as
 #: Meta-World's ML45 split holds out its test tasks, so that fine-tuning on them measures transfer.
@@ -61,7 +67,7 @@ class PretrainPlan:
     image_size: int = 64
     episodes: int = 10
     seed_start: int = 50_000
-    steps: int = 12_000
+    steps: int = 6_000
     batch_size: int = 64
     lr: float = 1e-3
     save_every: int = 500
@@ -124,9 +130,57 @@ def _json(path: Path, compute):
     return value
 
 
+def export_resume_state(out: str | Path, to: str | Path) -> Path:
+    """Copy what a new machine needs to resume the recipe in `out` into `to` (replaced): the
+    survey, the summary, the training run's config and its newest training state (weights,
+    optimiser, scheduler, step; the dataset is collected again from the same seeds)."""
+    from .atomic import atomic_directory
+    from .training.checkpoint import STATE_NAME, latest_checkpoint
+
+    out = Path(out)
+    ckpt = latest_checkpoint(out / "generalist")
+    if ckpt is None:
+        raise FileNotFoundError(f"{out / 'generalist'} holds no checkpoint to export")
+    with atomic_directory(Path(to)) as tmp:
+        for name in ("expert_survey.json", "pretrain.json"):
+            if (out / name).is_file():
+                shutil.copy2(out / name, tmp / name)
+        shutil.copy2(out / "generalist" / "train_config.json", tmp / "train_config.json")
+        (tmp / ckpt.name).mkdir()
+        shutil.copy2(ckpt / STATE_NAME, tmp / ckpt.name / STATE_NAME)
+    return Path(to)
+
+
+def import_resume_state(src: str | Path, out: str | Path) -> bool:
+    """Seed `out` from an exported resume state `src` where `out` has not got as far; returns
+    whether it did. The survey is kept; the training resumes from the exported step."""
+    from .atomic import atomic_write_text
+    from .training.checkpoint import STATE_NAME, latest_checkpoint, step_of
+
+    src, out = Path(src), Path(out)
+    steps = sorted(p for p in src.glob("step-*") if (p / STATE_NAME).is_file())
+    if not steps:
+        return False
+    run = out / "generalist"
+    have = latest_checkpoint(run) if (run / "checkpoints").is_dir() else None
+    if have is not None and step_of(have) >= step_of(steps[-1]):
+        return False
+    out.mkdir(parents=True, exist_ok=True)
+    if (src / "expert_survey.json").is_file() and not (out / "expert_survey.json").is_file():
+        shutil.copy2(src / "expert_survey.json", out / "expert_survey.json")
+    dest = run / "checkpoints" / steps[-1].name
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(steps[-1] / STATE_NAME, dest / STATE_NAME)
+    shutil.copy2(src / "train_config.json", run / "train_config.json")
+    atomic_write_text(run / "checkpoints" / "last", steps[-1].name)
+    return True
+
+
 def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int | None = None,
-                 stages: tuple[str, ...] = ("survey", "collect", "train", "evaluate")) -> dict:
-    """Run the recipe into `out` (resumable); returns the summary written to `out/pretrain.json`."""
+                 stages: tuple[str, ...] = ("survey", "collect", "train", "evaluate"),
+                 resume_from: str | Path | None = None) -> dict:
+    """Run the recipe into `out` (resumable; `resume_from`: an exported resume state that seeds a
+    fresh `out`); returns the summary written to `out/pretrain.json`."""
     import torch
 
     from .envs.collect import collect
@@ -139,6 +193,8 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
         torch.set_num_threads(threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if resume_from is not None and import_resume_state(resume_from, out):
+        print(f"resuming from the exported state in {resume_from}", flush=True)
     summary_path = out / "pretrain.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     summary["plan"] = asdict(plan)

@@ -189,6 +189,26 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
     run_quickstart(out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only)
 
 
+def cmd_pretrain_generalist(a: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from ..pretrain import DEFAULT_ROOT, RESUME_ROOT, PretrainPlan, export_resume_state, run_pretrain
+
+    plan = PretrainPlan()
+    if a.steps is not None:
+        plan = replace(plan, steps=a.steps)
+    out = a.out or str(DEFAULT_ROOT / plan.name)
+    if a.export_resume is not None:
+        to = a.export_resume or str(RESUME_ROOT / plan.name)
+        print(f"resume state exported to {export_resume_state(out, to)}")
+        return
+    resume_from = a.resume_from or (RESUME_ROOT / plan.name if (RESUME_ROOT / plan.name).is_dir() else None)
+    stages = ("survey", "collect", "train", "evaluate")
+    summary = run_pretrain(out, plan, threads=a.threads, stages=stages[: stages.index(a.until) + 1],
+                           resume_from=resume_from)
+    print(json.dumps({k: summary.get(k) for k in ("tasks", "left_out", "times_s", "policy", "eval")}, indent=2))
+
+
 def cmd_export(a: argparse.Namespace) -> None:
     from ..policies.export import artefact_summary, export_checkpoint, read_instructions
 
@@ -263,6 +283,24 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--specialist-only", action="store_true",
                    help="no generalist: train and evaluate the specialist alone (about half the time)")
     q.set_defaults(fn=cmd_quickstart)
+
+    pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipe of tiny-mt50)")
+    prsub = pr.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    pg = prsub.add_parser("generalist", help="survey the Meta-World experts, collect every task but the held-out "
+                                             "ones from several cameras, train the tiny generalist, evaluate it")
+    pg.add_argument("--out", default=None, help="the recipe's directory (default: ~/.cache/robodual/pretrain/<name>, "
+                                                "outside the work tree); every stage resumes there")
+    pg.add_argument("--threads", type=int, default=None)
+    pg.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the recipe's)")
+    pg.add_argument("--until", choices=["survey", "collect", "train", "evaluate"], default="evaluate",
+                    help="the last stage to run")
+    pg.add_argument("--resume-from", default=None,
+                    help="an exported resume state to seed a fresh --out (default: pretraining/<name> of the "
+                         "repository, where one is committed)")
+    pg.add_argument("--export-resume", nargs="?", const="", default=None, metavar="DIR",
+                    help="instead of running: export the newest resumable checkpoint of --out to DIR "
+                         "(default: pretraining/<name> of the repository, replaced)")
+    pg.set_defaults(fn=cmd_pretrain_generalist)
 
     c = sub.add_parser("collect", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
     c.add_argument("--env", default="metaworld")

@@ -237,6 +237,14 @@ class _Graphs:
         self.version: tuple | None = None
         self.failed: str | None = None  # why building a graph failed for these weights
 
+    # Sessions belong to one model object: a copy or a pickle of the model starts without any
+    # (a lock and ONNX Runtime sessions cannot be copied, and the copy's weights may change apart)
+    def __deepcopy__(self, memo) -> "_Graphs":
+        return _Graphs()
+
+    def __reduce__(self):
+        return (_Graphs, ())
+
 
 _GRAPHS_ATTR = "_robodual_graphs"
 
