@@ -44,6 +44,7 @@ class PretrainPlan:
     Args:
         name: the generalist's shipped name.
         held_out: tasks never collected for pretraining.
+        survey_tasks: the tasks surveyed (None: every Meta-World task).
         survey_seeds: seeds of the expert survey (apart from collection and evaluation seeds).
         survey_start: the first survey seed.
         min_expert_success: a task whose expert succeeds on fewer of the survey seeds is left out.
@@ -60,6 +61,7 @@ class PretrainPlan:
 
     name: str = "tiny-mt50"
     held_out: list[str] = field(default_factory=lambda: list(HELD_OUT_TASKS))
+    survey_tasks: list[str] | None = None
     survey_seeds: int = 10
     survey_start: int = 900_000
     min_expert_success: float = 0.8
@@ -177,8 +179,8 @@ def import_resume_state(src: str | Path, out: str | Path) -> bool:
 
 
 def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int | None = None,
-                 stages: tuple[str, ...] = ("survey", "collect", "train", "evaluate"),
-                 resume_from: str | Path | None = None) -> dict:
+                 stages: tuple[str, ...] = ("survey", "collect", "train", "evaluate", "ship"),
+                 resume_from: str | Path | None = None, ship_root: str | Path | None = None) -> dict:
     """Run the recipe into `out` (resumable; `resume_from`: an exported resume state that seeds a
     fresh `out`); returns the summary written to `out/pretrain.json`."""
     import torch
@@ -207,7 +209,7 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
 
     t = time.perf_counter()
     seeds = list(range(plan.survey_start, plan.survey_start + plan.survey_seeds))
-    survey = _json(out / "expert_survey.json", lambda: survey_experts(list(TASKS), seeds))
+    survey = _json(out / "expert_survey.json", lambda: survey_experts(list(plan.survey_tasks or TASKS), seeds))
     times.setdefault("survey_s", round(time.perf_counter() - t, 1))
     kept, left = pretraining_tasks(plan, survey)
     summary.update(tasks=kept, left_out=left)
@@ -242,12 +244,111 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
 
     t = time.perf_counter()
     tasks = [x for x in plan.eval_tasks if x in kept]
+    seeds = f"{plan.eval_seed_start}-{plan.eval_seed_start + plan.eval_episodes - 1}"
     info = run_eval(EvalConfig(policy=str(policy_dir), tasks=",".join(tasks), out=str(out / "eval"),
-                               episodes=plan.eval_episodes, seed_start=plan.eval_seed_start,
-                               max_steps=plan.eval_max_steps, threads=threads))
+                               episodes=plan.eval_episodes, seeds=seeds, max_steps=plan.eval_max_steps,
+                               threads=threads, videos=0))
     times["eval_s"] = round(time.perf_counter() - t, 1)
     summary["eval"] = {"per_task_pc_success": {k: v["pc_success"] for k, v in info["per_task"].items()},
+                       "per_task_successes": {k: [v["successes"], v["n_episodes"]] for k, v in info["per_task"].items()},
                        "overall_pc_success": info["overall"]["pc_success"],
-                       "overall_ci95": info["overall"].get("ci95")}
+                       "overall_ci95": [round(float(x), 1) for x in info["overall"].get("ci95") or []],
+                       "seeds": f"{plan.eval_seed_start}-{plan.eval_seed_start + plan.eval_episodes - 1}"}
     save()
+    if "ship" in stages:
+        from .policies.shipped import write_shipped
+
+        card = model_card(plan, summary, out)
+        summary["shipped"] = str(write_shipped(policy_dir, plan.name, card, card_markdown(card),
+                                               root=None if ship_root is None else Path(ship_root)))
+        save()
     return summary
+
+
+def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
+    """The facts of a pretrained generalist's card, as data."""
+    import platform
+
+    import torch
+
+    from .evaluation.bench import _cpu_name
+
+    train = json.loads((out / "generalist" / "train_summary.json").read_text())
+    gcfg = json.loads((Path(summary["policy"]) / "config.json").read_text())["generalist"]
+    meta = json.loads((out / "dataset" / "meta" / "robodual_collection.json").read_text())
+    per_task = meta["per_task"]
+    return {
+        "name": plan.name,
+        "backend": "tiny",
+        "k_g_bins": [gcfg["chunk_size"], gcfg["n_bins"]],
+        "data": {
+            "env": "metaworld (v3)", "tasks": summary["tasks"], "held_out_tasks": plan.held_out,
+            "left_out": summary["left_out"], "episodes_per_task": plan.episodes,
+            "episodes": sum(len(e["seeds"]) for e in per_task.values()),
+            "frames": sum(sum(e["lengths"]) for e in per_task.values()),
+            "seeds": f"from {plan.seed_start} per task (failed attempts skipped)",
+            "cameras": plan.cameras, "image_size": plan.image_size,
+            "expert_survey": f"{plan.survey_seeds} seeds per task from {plan.survey_start}; a task is kept at "
+                             f">= {plan.min_expert_success:.0%} expert success",
+        },
+        "training": {
+            "steps": train["steps"], "batch_size": plan.batch_size, "lr": plan.lr,
+            "camera_pool": True, "model": train.get("params"),
+            "final_loss": train.get("final_loss"), "final_token_accuracy": train.get("final_token_accuracy"),
+            "samples_per_s": train.get("samples_per_s"),
+            "wall_s": summary.get("times_s", {}).get("train_s"),
+        },
+        "machine": {"cpu": _cpu_name(), "threads": torch.get_num_threads(), "accelerator": "none",
+                    "torch": torch.__version__, "platform": platform.platform()},
+        "generalist_only": summary.get("eval"),
+        "eval_view": f"{plan.cameras[0]} {plan.image_size} px, at most {plan.eval_max_steps} steps, a new chunk every "
+                     f"{gcfg['chunk_size']} steps",
+        "reproduce": "robodual pretrain generalist --threads 1",
+    }
+
+
+def card_markdown(card: dict) -> str:
+    """The model card a person reads (README.md of the shipped directory)."""
+    d, t, m, ev = card["data"], card["training"], card["machine"], card.get("generalist_only") or {}
+    acc = t["final_token_accuracy"]
+    rows = "\n".join(f"| {task} | {k}/{n} |" for task, (k, n) in (ev.get("per_task_successes") or {}).items())
+    left = "\n".join(f"- `{task}`: {why}" for task, why in d["left_out"].items())
+    wall = f"{t['wall_s'] / 3600:.1f} h" if t.get("wall_s") else "not recorded"
+    return f"""# {card['name']}: a tiny VLA generalist pretrained on {len(d['tasks'])} Meta-World tasks
+
+A `tiny`-backend generalist (a small ViT per view slot, a frozen all-MiniLM-L6-v2 instruction
+encoder, a {t['model']['decoder'] if t.get('model') else '?'}-parameter causal decoder; {t['model']['total'] if t.get('model') else '?'} parameters in all)
+that decodes {card['k_g_bins'][1]}-bin action tokens, k_g = {card['k_g_bins'][0]} per chunk. Load it by name wherever a generalist is
+accepted (`--generalist {card['name']}`, `init_from = "{card['name']}"`); fine-tune it on your task with
+`robodual train generalist --init-from {card['name']} ...`, which maps your dataset's camera onto its
+view slot and resizes your images to its {d['image_size']} px input.
+
+## Data
+- {d['episodes']} scripted-expert demonstrations ({d['frames']} frames), {d['episodes_per_task']} per task, {d['seeds']}.
+- Cameras: {', '.join(d['cameras'])} at {d['image_size']} px; each training sample's view slot shows one of them,
+  drawn uniformly (so no one camera is the only one it knows).
+- Tasks ({len(d['tasks'])}): {', '.join(d['tasks'])}.
+- Expert survey: {d['expert_survey']}.
+- Held out (never collected, the targets of robodual's claims experiments and quickstart, as
+  Meta-World's ML45 split holds out its test tasks): {', '.join(d['held_out_tasks'])}.
+
+Left out, and why:
+{left}
+
+## Training
+{t['steps']} steps of batch {t['batch_size']}, AdamW lr {t['lr']} (cosine), next-token loss on the action tokens;
+final training-batch loss {t['final_loss']:.3f}, token accuracy {acc:.3f}; {t['samples_per_s']} samples/s.
+Wall time {wall} on {m['cpu']}, {m['threads']} torch thread(s), no accelerator (torch {m['torch']}).
+
+## Generalist alone, on unseen seeds
+{ev.get('overall_pc_success', float('nan')):.1f}% overall, Wilson 95% {ev.get('overall_ci95')}, seeds {ev.get('seeds')} (collection used
+{d['seeds']}), {card['eval_view']}:
+
+| task | successes |
+|---|---|
+{rows}
+
+## Reproduce
+`{card['reproduce']}` (every stage resumes; `--until` stops after one). The shipped files are
+checked against the sha256 in `card.json` when loaded.
+"""

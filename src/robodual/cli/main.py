@@ -203,7 +203,7 @@ def cmd_pretrain_generalist(a: argparse.Namespace) -> None:
         print(f"resume state exported to {export_resume_state(out, to)}")
         return
     resume_from = a.resume_from or (RESUME_ROOT / plan.name if (RESUME_ROOT / plan.name).is_dir() else None)
-    stages = ("survey", "collect", "train", "evaluate")
+    stages = ("survey", "collect", "train", "evaluate", "ship")
     summary = run_pretrain(out, plan, threads=a.threads, stages=stages[: stages.index(a.until) + 1],
                            resume_from=resume_from)
     print(json.dumps({k: summary.get(k) for k in ("tasks", "left_out", "times_s", "policy", "eval")}, indent=2))
@@ -292,8 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "outside the work tree); every stage resumes there")
     pg.add_argument("--threads", type=int, default=None)
     pg.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the recipe's)")
-    pg.add_argument("--until", choices=["survey", "collect", "train", "evaluate"], default="evaluate",
-                    help="the last stage to run")
+    pg.add_argument("--until", choices=["survey", "collect", "train", "evaluate", "ship"], default="ship",
+                    help="the last stage to run (ship: write the weights and the model card into the package)")
     pg.add_argument("--resume-from", default=None,
                     help="an exported resume state to seed a fresh --out (default: pretraining/<name> of the "
                          "repository, where one is committed)")

@@ -1,0 +1,53 @@
+"""The pretraining recipe (`robodual pretrain generalist`) end to end on a tiny plan: survey,
+multi-camera collection, camera-pool training, evaluation, the shipped directory and its card,
+and the resume state a new machine continues from."""
+
+import json
+
+import pytest
+
+from robodual.policies import from_pretrained, shipped
+from robodual.pretrain import PretrainPlan, export_resume_state, pretraining_tasks, run_pretrain
+
+TINY = {"width": 32, "layers": 1, "heads": 2, "vision_layers": 1, "patch_size": 8, "text_max_tokens": 8}
+
+
+def plan(**kw) -> PretrainPlan:
+    d = dict(name="tiny-test", survey_tasks=["reach", "drawer-open"], survey_seeds=1, held_out=["drawer-open"],
+             cameras=["topview", "corner2"], image_size=32, episodes=1, steps=2, batch_size=4, save_every=1,
+             overrides=dict(TINY), eval_tasks=["reach", "drawer-open"], eval_episodes=1, eval_max_steps=4)
+    return PretrainPlan(**{**d, **kw})
+
+
+def test_held_out_and_failing_tasks_are_left_out_with_their_reason():
+    survey = {"a": {"successes": 10, "episodes": 10}, "b": {"successes": 7, "episodes": 10},
+              "drawer-open": {"successes": 10, "episodes": 10}}
+    kept, left = pretraining_tasks(PretrainPlan(), survey)
+    assert kept == ["a"] and left == {"b": "expert succeeds on 7/10 survey seeds",
+                                      "drawer-open": "held out (a target task)"}
+
+
+@pytest.mark.slow
+def test_the_recipe_ships_a_generalist_with_its_card_and_a_new_machine_resumes_it(tmp_path, monkeypatch):
+    out, store = tmp_path / "pre", tmp_path / "store"
+    summary = run_pretrain(out, plan(), threads=1, ship_root=store)
+    assert summary["tasks"] == ["reach"] and summary["left_out"] == {"drawer-open": "held out (a target task)"}
+    assert list(summary["eval"]["per_task_successes"]) == ["reach"]  # held-out tasks are not its card's
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", store)
+    shipped._verified.cache_clear()
+    g = from_pretrained("tiny-test")
+    assert g.image_keys == ["observation.images.topview"]  # one view slot, fed by both cameras
+    card = json.loads((store / "tiny-test" / "card.json").read_text())
+    assert card["data"]["held_out_tasks"] == ["drawer-open"] and card["data"]["cameras"] == ["topview", "corner2"]
+    assert card["training"]["steps"] == 2 and card["machine"]["cpu"]
+    text = (store / "tiny-test" / "README.md").read_text()
+    assert "Held out" in text and "| reach | " in text and "robodual pretrain generalist" in text
+    # a session about to end exports the resume state; a new machine continues from it
+    state = export_resume_state(out, tmp_path / "resume")
+    assert sorted(p.name for p in state.iterdir()) == ["expert_survey.json", "pretrain.json", "step-0000002",
+                                                       "train_config.json"]
+    fresh = tmp_path / "fresh"
+    again = run_pretrain(fresh, plan(steps=3), threads=1, stages=("survey", "collect", "train"),
+                         resume_from=state)
+    run = json.loads((fresh / "generalist" / "train_summary.json").read_text())
+    assert run["resumed_from"] == 2 and run["steps"] == 3 and again["policy"]
