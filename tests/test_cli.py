@@ -60,6 +60,23 @@ def test_quickstart_fast_smoke(tmp_path):
     assert set(summary["times_s"]) >= {"train_generalist_s", "cache_s", "train_specialist_s", "eval_s"}
 
 
+def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_path, dual, capsys):
+    """--generalist: the pretrained generalist (here one trained on a 16 px camera "cam") is
+    fine-tuned on the quickstart's topview 64 px data, then cached, conditioned on and evaluated."""
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--fast", "--generalist", str(dual["generalist"]), "--out", str(out)]) == 0
+    summary = json.loads((out / "quickstart_summary.json").read_text())
+    assert summary["policy_kind"] == "dual" and summary["plan"]["pretrained_generalist"] == str(dual["generalist"])
+    gtc = json.loads((out / "generalist" / "train_config.json").read_text())
+    assert gtc["init_from"] == str(dual["generalist"])
+    tuned = json.loads(next((out / "generalist" / "checkpoints").glob("step-*/pretrained_model/config.json")).read_text())
+    assert tuned["generalist"]["image_keys"] == ["observation.images.topview"]
+    assert tuned["extra"]["camera_map"] == {"observation.images.topview": "observation.images.cam"}
+    # the directory resumes the generalist it began with only
+    assert main(["quickstart", "--fast", "--out", str(out)]) == 2
+    assert "holds a generalist fine-tuned from" in capsys.readouterr().err
+
+
 def test_quickstart_specialist_only_fast_smoke(tmp_path, capsys):
     out = tmp_path / "qs"
     assert main(["quickstart", "--fast", "--specialist-only", "--out", str(out)]) == 0

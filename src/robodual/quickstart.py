@@ -30,7 +30,9 @@ class QuickstartPlan:
     episodes: int = 30
     # the dual system (the generalist, its cache, a specialist conditioned on it) or the specialist alone
     dual: bool = True
-    # the tiny VLA generalist
+    # the tiny VLA generalist: None trains it from scratch; a shipped name (e.g. "tiny-mt50") or a
+    # generalist directory is fine-tuned from (its camera slot takes the quickstart's camera)
+    pretrained_generalist: str | None = None
     generalist_steps: int = 3000
     generalist_batch_size: int = 64
     generalist_lr: float = 1e-3
@@ -79,8 +81,23 @@ def _refuse_other_mode(out: Path, dual: bool) -> None:
                          "or choose another --out")
 
 
+def _refuse_other_generalist(out: Path, pretrained: str | None) -> None:
+    """A quickstart directory resumes the generalist it began with: from scratch, or fine-tuned."""
+    saved = out / "generalist" / "train_config.json"
+    if not saved.is_file():
+        return
+    began = json.loads(saved.read_text()).get("init_from")
+    if (began is None) != (pretrained is None):
+        held = f"a generalist fine-tuned from {began}" if began else "a generalist trained from scratch"
+        raise ValueError(f"quickstart: {out} holds {held}; run it {'with --generalist ' + began if began else 'without --generalist'} "
+                         "to continue it, or choose another --out")
+
+
 def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False,
-                   specialist_only: bool = False) -> dict:
+                   specialist_only: bool = False, generalist: str | None = None,
+                   generalist_steps: int | None = None) -> dict:
+    """Run the quickstart into `out`. generalist: fine-tune this pretrained generalist (a shipped
+    name or a directory) instead of training one from scratch; generalist_steps: its steps."""
     import torch
 
     from .envs.collect import collect
@@ -97,8 +114,15 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     plan = SPECIALIST_ONLY if specialist_only else DUAL
     if fast:
         plan = _fast(plan)
+    if generalist is not None or generalist_steps is not None:
+        if specialist_only:
+            raise ValueError("quickstart: --generalist and --generalist-steps need the dual quickstart "
+                             "(without --specialist-only)")
+        plan = replace(plan, pretrained_generalist=generalist or plan.pretrained_generalist,
+                       generalist_steps=generalist_steps or plan.generalist_steps)
     out = Path(out)
     _refuse_other_mode(out, plan.dual)
+    _refuse_other_generalist(out, plan.pretrained_generalist)
     out.mkdir(parents=True, exist_ok=True)
     stages = 5 if plan.dual else 3
     stage = iter(range(1, stages + 1))
@@ -117,11 +141,15 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     extra: dict = {}
     if plan.dual:
         grun = out / "generalist"
-        print(f"[{next(stage)}/{stages}] training the tiny VLA generalist for {plan.generalist_steps} steps -> {grun}")
+        what = (f"fine-tuning the pretrained generalist {plan.pretrained_generalist}" if plan.pretrained_generalist
+                else "training the tiny VLA generalist")
+        print(f"[{next(stage)}/{stages}] {what} for {plan.generalist_steps} steps -> {grun}")
         t = time.perf_counter()
-        gtc = GeneralistTrainConfig(dataset=str(data), out=str(grun), backend="tiny", steps=plan.generalist_steps,
+        start = ({"init_from": plan.pretrained_generalist} if plan.pretrained_generalist
+                 else {"backend": "tiny"})
+        gtc = GeneralistTrainConfig(dataset=str(data), out=str(grun), steps=plan.generalist_steps,
                                     batch_size=plan.generalist_batch_size, lr=plan.generalist_lr,
-                                    save_every=max(1, plan.generalist_steps // 6))
+                                    save_every=max(1, plan.generalist_steps // 6), **start)
         gpolicy = train_generalist(gtc, resume=(grun / "train_config.json").is_file())
         timed("train_generalist_s", t)
 

@@ -186,7 +186,8 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
     from ..quickstart import run_quickstart
 
     out = a.out or ("runs/quickstart-specialist" if a.specialist_only else "runs/quickstart")
-    run_quickstart(out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only)
+    run_quickstart(out, threads=a.threads, fast=a.fast, specialist_only=a.specialist_only,
+                   generalist=a.generalist, generalist_steps=a.generalist_steps)
 
 
 def cmd_pretrain_generalist(a: argparse.Namespace) -> None:
@@ -280,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output directory (default: runs/quickstart, with --specialist-only runs/quickstart-specialist)")
     q.add_argument("--threads", type=int, default=None)
     q.add_argument("--fast", action="store_true", help="a tiny smoke-test version (minutes, no learning expected)")
+    q.add_argument("--generalist", default=None, metavar="NAME|DIR",
+                   help="fine-tune this pretrained generalist (a shipped name such as tiny-mt50, or a generalist "
+                        "directory) instead of training one from scratch")
+    q.add_argument("--generalist-steps", type=int, default=None, help="the generalist's training or fine-tuning steps")
     q.add_argument("--specialist-only", action="store_true",
                    help="no generalist: train and evaluate the specialist alone (about half the time)")
     q.set_defaults(fn=cmd_quickstart)

@@ -240,11 +240,11 @@ class GeneralistTrainConfig(TrainConfig):
         model_path: hf backend: local directory of the base VLM.
         lora_rank: hf backend: LoRA rank (None: the config's, the paper's 32; 0: frozen).
         chunk_size: k_g, actions per generated chunk (None: the config's, 8).
-        init_from: a trained generalist (run or policy directory) the run starts from instead of
-            fresh weights (fine-tuning a broadly pretrained generalist on target tasks): its
-            backend config and action statistics are kept, so the dataset must have its cameras,
-            image size and action dimension, and backend, model_path, chunk_size and overrides
-            are left unset. The dataset may record other cameras and another image size: its
+        init_from: a trained generalist (run or policy directory, or a shipped name such as
+            "tiny-mt50") the run starts from instead of fresh weights (fine-tuning a broadly
+            pretrained generalist on target tasks): its backend config and action statistics are
+            kept, so the dataset must have its action dimension and one camera per view slot,
+            and backend, model_path, chunk_size and overrides are left unset. The dataset may record other cameras and another image size: its
             cameras are mapped in order onto the generalist's view slots (the mapping is saved
             with the run) and its images are resized to the generalist's input.
         camera_pool: the generalist gets one view slot, named after the first of the run's
