@@ -27,7 +27,8 @@ from diffusers import DDIMScheduler, DDPMScheduler, SchedulerMixin
 from ..records import SpecialistCondition
 from . import graph_runtime as _graph
 from . import inference as _inference
-from .guidance import combine, encode_branches, guidance_drop, guided, guided_steps, step_branches  # noqa: F401  (guidance_drop, guided: part of this API)
+from .guidance import (  # noqa: F401  (combine, guidance_drop, guided: part of this API)
+    combine, denoising_loop, encode_branches, guidance_drop, guided, guided_steps, step_branches)
 from .configuration import GUIDABLE, SpecialistConfig, scheduler_class
 from .modeling import EncodedCondition, SpecialistModel
 
@@ -242,27 +243,29 @@ def denoise_loop(
 def _denoise(model, scheduler, enc, x, use_cfg, guidance_scale, num_inference_steps, generator, fast: bool):
     cfg = model.cfg
     scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-    device = x.device
     steps = num_inference_steps or cfg.num_inference_steps
-    repeats = 2 if use_cfg else 1
-    if fast:  # DDIM through specialist/inference.py
-        ddim = _inference.DDIMSteps(scheduler, steps, device=device)
-        run = _inference.FastDenoiser(model, enc, ddim.timesteps, repeats)
-        for i, n in enumerate(step_branches(use_cfg, guided_steps(cfg, ddim.timesteps))):
-            out = run(i, x, n)
-            x = ddim.step(i, combine(out, scale) if n == 2 else out, x, generator)
-        return x
+    if fast:  # the precomputed denoiser and DDIM coefficients of specialist/inference.py
+        ddim = _inference.DDIMSteps(scheduler, steps, device=x.device)
+        denoiser = _inference.FastDenoiser(model, enc, ddim.timesteps, 2 if use_cfg else 1)
+        branches = step_branches(use_cfg, guided_steps(cfg, ddim.timesteps))
+        return denoising_loop(denoiser, lambda i, out, x: ddim.step(i, out, x, generator), x, branches, scale)
     # eager: the plain module code and the scheduler's own step, as in a diffusers pipeline
-    scheduler.set_timesteps(steps, device=device)
+    scheduler.set_timesteps(steps, device=x.device)
     sigma0 = scheduler.init_noise_sigma
     if not (isinstance(sigma0, (int, float)) and sigma0 == 1):
         x = x * sigma0
+    timesteps = scheduler.timesteps
     enc_cond = enc.head(x.shape[0]) if use_cfg else enc  # the conditional branch's rows
-    for i, (t, n) in enumerate(zip(scheduler.timesteps, step_branches(use_cfg, guided_steps(cfg, scheduler.timesteps)))):
+
+    def denoiser(i: int, x: torch.Tensor, n: int) -> torch.Tensor:
+        t = timesteps[i]
         inp = scheduler.scale_model_input(torch.cat([x] * n) if n > 1 else x, t)
-        out = model.denoise(inp, t.expand(inp.shape[0]).to(device), enc if n == 2 else enc_cond)
-        x = scheduler.step(combine(out, scale) if n == 2 else out, t, x, generator=generator).prev_sample
-    return x
+        return model.denoise(inp, t.expand(inp.shape[0]).to(x.device), enc if n == 2 else enc_cond)
+
+    def stepper(i: int, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return scheduler.step(out, timesteps[i], x, generator=generator).prev_sample
+
+    return denoising_loop(denoiser, stepper, x, step_branches(use_cfg, guided_steps(cfg, timesteps)), scale)
 
 
 @torch.no_grad()

@@ -41,7 +41,7 @@ from torch import nn
 from ..records import SpecialistCondition
 from . import inference as _inference
 from .configuration import SpecialistConfig, scheduler_class_name
-from .guidance import combine, encode_branches, guided_steps, step_branches
+from .guidance import denoising_loop, encode_branches, guided_steps, step_branches
 
 OPSET = 18
 #: Sessions kept per model (least recently used dropped first).
@@ -93,10 +93,8 @@ class ControlStep(nn.Module):
         cond, x = self.condition(proprio, *rest)
         enc, use_cfg = encode_branches(self.model, cond, self.guidance_scale, fast=True)
         run = _inference.FastDenoiser(self.model, enc, self.ddim.timesteps, 2 if use_cfg else 1)
-        for i, n in enumerate(step_branches(use_cfg, self.guided_steps)):
-            out = run(i, x, n)  # an unguided step traces the conditional rows alone
-            x = self.ddim.step(i, combine(out, self.guidance_scale) if n == 2 else out, x)
-        return x
+        # `sample`'s own loop (an unguided step traces the conditional rows alone)
+        return denoising_loop(run, self.ddim.step, x, step_branches(use_cfg, self.guided_steps), self.guidance_scale)
 
 
 def config_refusal(cfg: SpecialistConfig) -> str | None:

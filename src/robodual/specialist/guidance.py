@@ -49,6 +49,21 @@ def step_branches(use_cfg: bool, guided_steps: list[bool]) -> list[int]:
     return [2 if use_cfg and g else 1 for g in guided_steps]
 
 
+def denoising_loop(denoiser, stepper, x: torch.Tensor, branches: list[int], scale: float) -> torch.Tensor:
+    """The one sampling loop, from the initial noise x to the clean sample, on every path (eager,
+    fast, and the ONNX graph, which traces it):
+
+        for each step i: out = denoiser(i, x, branches[i]); x = stepper(i, guided out, x)
+
+    denoiser(i, x, n): the model output at step i for x, both guidance branches stacked
+    (conditional rows first) when n == 2, the conditional rows alone when n == 1;
+    stepper(i, out, x): the scheduler's update from step i to the next listed timestep."""
+    for i, n in enumerate(branches):
+        out = denoiser(i, x, n)
+        x = stepper(i, combine(out, scale) if n == 2 else out, x)
+    return x
+
+
 def uses_guidance(cfg: SpecialistConfig, scale: float) -> bool:
     """Whether sampling at `scale` runs the unconditional branch (scale 1 is the conditional model)."""
     return scale != 1.0 and len(cfg.guided_conditions) > 0
