@@ -139,6 +139,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
         stepper.warm_up()  # the robot's first tick should not load the text encoder or export the graph
         server = PolicyServer(stepper, host=a.host, token=token, sock=sock, hello_timeout_s=a.hello_timeout,
                               idle_timeout_s=a.idle_timeout or None, max_pending=a.max_pending,
+                              max_auth_failures=a.max_auth_failures, lockout_s=a.lockout,
                               insecure_no_token=a.insecure_no_token)
         previous = signal.signal(signal.SIGTERM, lambda *_: server.shutdown())  # a clean stop, worker closed
         print(f"serving {a.policy} on {server.url} ({'token required' if token else 'no token'}); Ctrl-C stops",
@@ -364,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--idle-timeout", type=float, default=60.0,
                     help="seconds without a request after which a robot's session is closed, freeing the policy "
                          "for the next robot (default 60; 0: never)")
+    sv.add_argument("--max-auth-failures", type=int, default=5,
+                    help="wrong tokens from one address within --lockout seconds that lock it out")
+    sv.add_argument("--lockout", type=float, default=60.0, help="seconds an address is locked out for")
     sv.add_argument("--max-pending", type=int, default=16,
                     help="unauthenticated connections held at once; one more closes the oldest (default 16)")
     sv.add_argument("--max-instruction-chars", type=int, default=1000,
