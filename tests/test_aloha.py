@@ -150,6 +150,7 @@ def test_transfer_cube_expert_lifts_then_hands_over():
         env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
 def test_expert_wrist_does_not_flip(task):
     """Pointing down passes the wrist singularity (wrist_angle 0); the rolls must not spin by pi."""
@@ -210,6 +211,7 @@ def test_reward_matches_gym_aloha():
 
 
 # ---------------------------------------------------------------------------------- pipeline
+@pytest.mark.slow
 def test_collect_train_eval_end_to_end(tmp_path):
     from robodual.cli.main import main
     from robodual.data import LeRobotDataset

@@ -49,6 +49,7 @@ def make_cond(B=2, L=5, seed=0, generalist=False, chunk=6, A=3) -> SpecialistCon
 
 
 # --- the benchmark ---------------------------------------------------------------------------
+@pytest.mark.slow
 def test_bench_cpu_preset_returns_sane_numbers():
     r = bench_specialist("cpu", repeats=2, warmup=1)
     for key in (
@@ -69,6 +70,7 @@ def test_bench_cpu_preset_returns_sane_numbers():
     assert r["fast_step_ms"] > 0 and r["speedup_vs_fast"] == pytest.approx(r["fast_step_ms"] / r["step_ms"])
 
 
+@pytest.mark.slow
 def test_bench_options():
     before = torch.get_num_threads()
     r = bench_specialist("cpu", image_size=32, cameras=2, threads=1, repeats=1, warmup=0, dtype="bfloat16", baseline=True)
@@ -105,6 +107,7 @@ def test_ddim_steps_equal_ddim_scheduler(prediction_type, clip, steps, dtype, sp
 
 
 
+@pytest.mark.slow
 def test_count_flops_counts_matmuls_and_the_bench_reports_flops_and_peak():
     a, b = torch.randn(3, 5), torch.randn(5, 7)
     assert count_flops(lambda: a @ b) == 2 * 3 * 5 * 7
@@ -191,6 +194,7 @@ def test_fast_denoiser_matches_model_denoise(kw, generalist, repeats):
             torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4 * ref.abs().max().item())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spacing", ["linspace", "trailing", "leading"])
 def test_fast_sampling_matches_reference_and_returns_a_normal_tensor(spacing):
     cfg = small_cfg(timestep_spacing=spacing)

@@ -7,6 +7,7 @@ import os
 import traceback
 from pathlib import Path
 
+import pytest
 import numpy as np
 import torch
 import torch.distributed as dist
@@ -51,6 +52,7 @@ def _worker(rank: int, world: int, init: str, gdir: str, ds: str, root: str) -> 
     os._exit(0)
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_write_the_single_process_cache(dual, tmp_path):
     ds = with_phrasings(dual["dataset"], tmp_path / "ds", PHRASINGS)
     gdir = dual["generalist"]

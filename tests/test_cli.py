@@ -6,6 +6,7 @@ from robodual.cli.main import main
 from robodual.data import LeRobotDataset
 
 
+@pytest.mark.slow
 def test_collect_train_eval_end_to_end(tmp_path, capsys):
     ds, run, ev = tmp_path / "ds", tmp_path / "run", tmp_path / "eval"
     assert main(["collect", "--env", "metaworld", "--tasks", "handle-press", "--episodes", "2",
@@ -45,6 +46,7 @@ def test_bad_input_is_one_clear_line(argv, message, tmp_path, capsys, monkeypatc
     assert len(err) == 1 and err[0].startswith("robodual: error:") and message in err[0]
 
 
+@pytest.mark.slow
 def test_quickstart_fast_smoke(tmp_path):
     """The default quickstart is the dual pipeline: generalist, cache, dual specialist, dual eval."""
     out = tmp_path / "qs"
@@ -77,6 +79,7 @@ def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_p
     assert "holds a generalist fine-tuned from" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_quickstart_specialist_only_fast_smoke(tmp_path, capsys):
     out = tmp_path / "qs"
     assert main(["quickstart", "--fast", "--specialist-only", "--out", str(out)]) == 0
@@ -91,6 +94,7 @@ def test_quickstart_specialist_only_fast_smoke(tmp_path, capsys):
     assert not (out / "generalist").exists()
 
 
+@pytest.mark.slow
 def test_generalist_train_eval_cache_bench(tmp_path, capsys):
     ds, run, ev, cache = tmp_path / "ds", tmp_path / "gen", tmp_path / "eval", tmp_path / "cache"
     assert main(["collect", "--tasks", "handle-press", "--episodes", "1", "--image-size", "32",

@@ -20,6 +20,7 @@ CLIENT = ROOT / "packages" / "robodual-client"
 
 ROBOT = r"""
 import json, sys
+import pytest
 import numpy as np
 from robodual_client import PolicyClient
 
@@ -44,6 +45,7 @@ def _clean_env() -> dict:
     return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
 
 
+@pytest.mark.slow
 def test_the_client_package_alone_in_a_fresh_venv_drives_robodual_serve(dual, tmp_path):
     env = _clean_env()
     venv_dir = tmp_path / "robot-venv"

@@ -197,6 +197,7 @@ def test_instructions_cover_all_tasks():
 
 
 # ---------------------------------------------------------------------------------- collect
+@pytest.mark.slow
 def test_collect_resume_and_interrupt(tmp_path, monkeypatch):
     from robodual.data import LeRobotDataset, LeRobotDatasetWriter
     from robodual.envs.collect import COLLECTION_META, collect

@@ -193,6 +193,7 @@ def _tiny_text_policy():
     return policy
 
 
+@pytest.mark.slow
 def test_opposite_task_rate_and_motion_gap_run_on_a_tiny_policy():
     from robodual.evaluation.robustness import instruction_motion_gap, opposite_task_rate
 
@@ -269,6 +270,7 @@ class _Recording:
         policy.select_actions = select_actions
 
 
+@pytest.mark.slow
 def test_videos_show_the_viewing_camera_and_leave_the_policy_view_bit_identical(tmp_path):
     import imageio.v3 as iio
 
@@ -371,6 +373,7 @@ def test_parallel_episodes_equal_serial_ones_for_any_policy():
     assert [o.episode.index for o in _run(Greedy(), 3, seeds)] == list(range(7))  # in episode order
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("aggregation", [True, False])
 def test_batched_specialist_equals_serial_per_episode(aggregation):
     policy = _tiny_text_policy()
@@ -383,6 +386,7 @@ def test_batched_specialist_equals_serial_per_episode(aggregation):
     _same_episodes(serial[-1:], _run(policy, 1, seeds[-1:]))
 
 
+@pytest.mark.slow
 def test_parallel_evaluate_writes_the_serial_results(tmp_path):
     policy = _tiny_text_policy()
     kw = dict(env_name="metaworld", tasks=["reach"], episodes=3, max_steps=4, videos=1,
@@ -396,6 +400,7 @@ def test_parallel_evaluate_writes_the_serial_results(tmp_path):
     assert (a["num_envs"], b["num_envs"]) == (1, 2) and (tmp_path / "b" / b["per_episode"][0]["video"]).is_file()
 
 
+@pytest.mark.slow
 def test_dual_runtimes_stay_independent_across_parallel_envs(dual):
     from helpers import CAM
 
@@ -455,6 +460,7 @@ def test_timestep_spacing_is_an_evaluation_time_override():
         EvalConfig(policy="p", tasks="t", out="o", timestep_spacing="first")
 
 
+@pytest.mark.slow
 def test_guidance_interval_is_an_evaluation_time_override():
     """--guidance-interval changes a guided policy's action, a refused value leaves the policy as it
     was, and the flag parses "low,high"."""
@@ -483,6 +489,7 @@ def test_guidance_interval_is_an_evaluation_time_override():
         build_parser().parse_args(["eval", "--policy", "p", "--tasks", "t", "--out", "o", "--guidance-interval", "a,b"])
 
 
+@pytest.mark.slow
 def test_opposite_task_rate_batched_equals_serial():
     """The opposite-task runs batch the policy across environments like `evaluate`, with the same
     episodes as one environment at a time (3 episodes on 2 envs: one env takes a second episode)."""

@@ -267,6 +267,7 @@ def test_subsets_are_nested_and_fixed_by_the_seed():
 
 
 # -- running ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_tiny_experiment_runs_end_to_end(tiny):
     cfg_path, root, res = tiny
     plan = Plan(load_config(cfg_path))
@@ -297,6 +298,7 @@ def test_the_tiny_experiment_runs_end_to_end(tiny):
     assert len(videos) == 4 and all((root / v).is_file() for v in videos)  # largest size, train set only
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_every_step(tiny, tmp_path):
     cfg_path, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
@@ -304,6 +306,7 @@ def test_a_rerun_skips_every_step(tiny, tmp_path):
     assert res["ran"] == [] and len(res["skipped"]) == len(Plan(load_config(cfg_path)).steps)
 
 
+@pytest.mark.slow
 def test_a_run_limited_by_only_still_reports_every_finished_step_of_the_config(tiny, tmp_path):
     import json
 
@@ -318,6 +321,7 @@ def test_a_run_limited_by_only_still_reports_every_finished_step_of_the_config(t
     assert "The last run was limited to specialist (--only)" in page and "<th>dual-no-latents</th>" in page
 
 
+@pytest.mark.slow
 def test_a_changed_budget_reruns_only_that_policys_steps(tiny, tmp_path):
     _, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
@@ -332,6 +336,7 @@ def test_a_changed_budget_reruns_only_that_policys_steps(tiny, tmp_path):
     assert summary["steps"] == 3
 
 
+@pytest.mark.slow
 def test_a_killed_step_is_redone_and_its_dependents_kept(tiny, tmp_path):
     cfg_path, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
@@ -346,6 +351,7 @@ def test_a_killed_step_is_redone_and_its_dependents_kept(tiny, tmp_path):
     assert read_done(killed.directory(root)) and (ev.directory(root) / "eval" / "eval_info.json").is_file()
 
 
+@pytest.mark.slow
 def test_the_result_store_holds_every_result_and_a_fresh_directory_reruns_nothing(tiny, tmp_path, capsys):
     from robodual.cli.main import main
     from robodual.experiment.store import ResultStore, default_store
@@ -379,6 +385,7 @@ def test_the_result_store_holds_every_result_and_a_fresh_directory_reruns_nothin
     assert "come from the committed result store" in (other / "report.html").read_text()
 
 
+@pytest.mark.slow
 def test_a_stale_stored_result_is_reported_and_rerun_never_reused(tiny, tmp_path):
     from robodual.experiment.store import RESULT, ResultStore
 
@@ -416,6 +423,7 @@ def shutil_rmtree(p: Path) -> None:
     shutil.rmtree(p)
 
 
+@pytest.mark.slow
 def test_the_local_executor_runs_steps_in_processes_and_reports_failures(tiny, tmp_path):
     cfg_path, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
@@ -441,6 +449,7 @@ def test_the_local_executor_runs_steps_in_processes_and_reports_failures(tiny, t
     assert read_done(sub.directory(root)) is None
 
 
+@pytest.mark.slow
 def test_the_local_executor_passes_num_envs_to_an_evaluation(tiny, tmp_path):
     cfg_path, root, _ = tiny
     root = copy_experiment(root, tmp_path / "exp")
@@ -453,6 +462,7 @@ def test_the_local_executor_passes_num_envs_to_an_evaluation(tiny, tmp_path):
     assert json.loads((ev.directory(root) / "eval" / "eval_info.json").read_text())["num_envs"] == 3
 
 
+@pytest.mark.slow
 def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):
     pytest.importorskip("submitit")
     from robodual.experiment.executor_submitit import SubmititExecutor
@@ -468,6 +478,7 @@ def test_the_submitit_executor_runs_a_step_on_its_local_backend(tiny, tmp_path):
     assert list((tmp_path / "submitit").iterdir())  # submitit's job files
 
 
+@pytest.mark.slow
 def test_the_report_of_another_config_over_a_shared_directory(tiny, tmp_path):
     """`experiment report DIR --config FILE`: that config's plan over DIR's steps, its unrun steps
     reported as missing (DIR is a copy here that links the tiny experiment's steps)."""
@@ -489,6 +500,7 @@ def test_the_report_of_another_config_over_a_shared_directory(tiny, tmp_path):
     assert main(["experiment", "report", str(tmp_path / "none"), "--config", str(_write(tmp_path, raw=_raw()))]) == 2
 
 
+@pytest.mark.slow
 def test_the_report_is_self_contained(tiny):
     _, root, _ = tiny
     page = write_report(root).read_text()
@@ -673,6 +685,7 @@ def test_a_pretrained_generalist_is_planned_once_and_fine_tuned_per_size():
     assert frozen_eval.deps["policy"] is pre[0]
 
 
+@pytest.mark.slow
 def test_a_pretrained_generalist_is_fine_tuned_from_its_weights(tmp_path):
     from robodual.policies.generalist_policy import GeneralistPolicy
 

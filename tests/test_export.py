@@ -91,6 +91,7 @@ def exported(tmp_path_factory):
     return policy, out
 
 
+@pytest.mark.slow
 def test_the_artefact_holds_what_the_loader_needs(exported):
     _, out = exported
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "model.onnx", "normalization.json",
@@ -105,6 +106,7 @@ def test_the_artefact_holds_what_the_loader_needs(exported):
     assert ExportedPolicy(out).instructions == INSTRUCTIONS
 
 
+@pytest.mark.slow
 def test_a_sentence_pooled_policy_exports_its_one_latent_token(tmp_path):
     policy = tiny_policy()
     policy.config.text_pooling = "mean"
@@ -192,6 +194,7 @@ def test_the_numpy_resize_matches_torch_antialiased_bilinear():
         assert np.abs(got - ref).max() < 1e-6, (h, w, s)
 
 
+@pytest.mark.slow
 def test_a_dual_artefact_takes_the_generalists_output_and_matches_eager(tmp_path):
     policy = tiny_policy(dual=True, aggregation=False, seed=5)
     out = export_policy(policy, tmp_path / "dual", latent_tokens=10, exporter="torchscript")
@@ -246,6 +249,7 @@ def test_what_cannot_be_exported_is_refused_clearly(tmp_path):
         export_checkpoint(d, tmp_path / "hf_out")
 
 
+@pytest.mark.slow
 def test_cli_round_trip_and_its_one_line_errors(tmp_path, capsys):
     policy = tiny_policy(seed=8)
     policy.config.extra["dataset"] = str(tmp_path / "moved-away")  # not here: --instructions is needed

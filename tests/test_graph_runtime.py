@@ -44,6 +44,7 @@ def both(model, cond, scale=None, scheduler=None, seed=0):
     return ref, got
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1.0, 3.0])
 def test_ort_matches_eager_with_and_without_guidance(scale):
     model = model_of()
@@ -55,6 +56,7 @@ def test_ort_matches_eager_with_and_without_guidance(scale):
     assert (other - got).abs().max() > 1e-3
 
 
+@pytest.mark.slow
 def test_guidance_interval_is_in_the_graph_and_its_key():
     """A graph guides the steps the config's interval selects, as eager does, and a changed interval
     gets a graph of its own (not the cached one of the old interval)."""
@@ -81,6 +83,7 @@ def test_dual_condition_and_leading_spacing_match_eager():
     assert (got - ref).abs().max() < TOL_GUIDED
 
 
+@pytest.mark.slow
 def test_latent_lengths_share_a_padded_graph_and_stay_exact():
     model = model_of()
     for L in (3, 5, 8):  # all in the first bucket (8): one export
@@ -93,6 +96,7 @@ def test_latent_lengths_share_a_padded_graph_and_stay_exact():
     assert graph_runtime.latent_bucket(1) == 8 and graph_runtime.latent_bucket(9) == 16
 
 
+@pytest.mark.slow
 def test_changed_weights_are_exported_again():
     model = model_of()
     cond = make_cond(B=1, L=5)
@@ -108,6 +112,7 @@ def test_changed_weights_are_exported_again():
     assert (got - ref).abs().max() < TOL_GUIDED
 
 
+@pytest.mark.slow
 def test_a_model_that_has_sampled_through_ort_can_be_copied_and_pickled():
     """The sessions stay with their model: `copy.deepcopy` (as export does) and pickling work
     after an ort call, and the copy starts without sessions."""

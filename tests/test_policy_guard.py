@@ -40,6 +40,7 @@ def test_out_of_range_state_is_clipped_and_counted_and_garbage_is_refused():
         p.select_action({CAM: np.zeros((0, 16, 3), np.uint8), "observation.state": np.zeros(4)}, "x")
 
 
+@pytest.mark.slow
 def test_a_non_finite_chunk_is_refused_before_it_reaches_the_aggregation_buffer():
     p = policy()
     p.select_action(obs(np.zeros(4, np.float32)), "x")

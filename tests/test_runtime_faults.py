@@ -48,6 +48,7 @@ def run_ticks(rt, seconds, hz=50.0):
     return actions
 
 
+@pytest.mark.slow
 def test_worker_runs_beside_control_and_ages_are_measured(dual):
     rt = process_runtime(dual, faulty(dual, "none", slow_s=0.1))
     try:
@@ -64,6 +65,7 @@ def test_worker_runs_beside_control_and_ages_are_measured(dual):
         rt.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["crash", "hang", "raise"])
 def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_path, fault):
     rt = process_runtime(dual, faulty(dual, fault, at_call=2, once_file=str(tmp_path / "once")), hang_timeout_s=3.0)
@@ -89,6 +91,7 @@ def test_control_survives_a_faulty_worker_and_the_worker_is_restarted(dual, tmp_
         rt.close()
 
 
+@pytest.mark.slow
 def test_a_slow_worker_becomes_a_staleness_fault(dual):
     rt = process_runtime(dual, faulty(dual, "none", slow_s=2.0), staleness_limit=10)
     try:
@@ -101,6 +104,7 @@ def test_a_slow_worker_becomes_a_staleness_fault(dual):
         rt.close()
 
 
+@pytest.mark.slow
 def test_a_worker_that_cannot_start_is_a_clear_error():
     w = ProcessWorker(WorkerSpec("robodual.policies.generalist_policy:load_generalist", {"path": "/nonexistent"}),
                       max_startup_failures=2)
@@ -109,6 +113,7 @@ def test_a_worker_that_cannot_start_is_a_clear_error():
     w.close()
 
 
+@pytest.mark.slow
 def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
     rt = process_runtime(dual, faulty(dual, "none", slow_s=0.5))
     try:
@@ -124,6 +129,7 @@ def test_reset_drops_the_output_of_a_call_from_the_previous_episode(dual):
         rt.close()
 
 
+@pytest.mark.slow
 def test_a_standby_worker_takes_over_at_once(dual, tmp_path):
     rt = process_runtime(dual, faulty(dual, "crash", at_call=3, once_file=str(tmp_path / "once")),
                          hang_timeout_s=3.0, standby=True)

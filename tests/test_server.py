@@ -146,6 +146,7 @@ def test_stale_generalist_is_a_fault_reply(dual):
         srv.stop()
 
 
+@pytest.mark.slow
 def test_robodual_serve_with_the_generalist_in_a_worker_process(dual):
     """The CLI end to end: `robodual serve` as its own process, the dual runtime's generalist in a
     worker process beside it, a robot loop on the other end of the socket."""
@@ -296,6 +297,7 @@ def _start_cli_server(dual, tmp_path, *args):
         time.sleep(0.1)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prlimit and /proc are Linux's")
 def test_out_of_file_descriptors_the_server_survives_and_serves_a_real_client(dual, tmp_path):
     """EMFILE used to end websockets' accept loop, and with it `robodual serve` (exit code 0)."""
@@ -369,6 +371,7 @@ def test_a_connection_that_never_says_hello_is_closed(dual):
         srv.stop()
 
 
+@pytest.mark.slow
 def test_an_idle_session_is_closed_and_the_policy_freed(dual):
     srv = serve_dual(dual, idle_timeout_s=0.5)
     try:

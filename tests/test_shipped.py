@@ -59,7 +59,7 @@ def test_a_shipped_file_whose_hash_differs_from_its_card_is_refused(store):
 
 
 def test_an_unknown_name_lists_the_shipped_ones(store):
-    with pytest.raises(FileNotFoundError, match=r"'tiny-mt5' is neither.*shipped: tiny-test"):
+    with pytest.raises(FileNotFoundError, match=r"'tiny-mt5' is neither a policy directory.*shipped: tiny-test"):
         resolve_policy_dir("tiny-mt5")
     with pytest.raises(ValueError, match="no shipped policy named 'nope'; shipped: tiny-test"):
         shipped.shipped_policy_dir("nope")

@@ -114,6 +114,7 @@ def test_guidance_math():
     torch.testing.assert_close(guided(c, u, 0.0), u)
 
 
+@pytest.mark.slow
 def test_sampling_with_guidance_scale_one_equals_conditional_only():
     cfg = tiny_cfg()
     model = SpecialistModel(cfg).eval()
@@ -232,6 +233,7 @@ def test_scheduler_round_trip_and_exact_predictor(spacing):
     torch.testing.assert_close(x, x0, rtol=0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_training_reduces_loss_on_a_fixed_batch():
     torch.manual_seed(0)
     cfg = tiny_cfg()

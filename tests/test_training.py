@@ -95,6 +95,7 @@ def test_interrupted_checkpoint_write_keeps_the_previous_one(dataset, tmp_path, 
     assert all(torch.equal(before[k], after[k]) for k in before)
 
 
+@pytest.mark.slow
 def test_two_process_ddp_ends_with_identical_weights(dataset, tmp_path):
     dump = tmp_path / "dump"
     dump.mkdir()

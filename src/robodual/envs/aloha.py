@@ -21,6 +21,8 @@ action, gripper mapping, initial pose, object sampling, contact rewards) follows
   640x480 images per step).
 * **Horizon**: 400 steps for both tasks (gym-aloha registers 300; insertion by the scripted
   expert needs about 370).
+* **Scene variations** (evaluation only, ``variations=[...]``): ``distractors``, ``background``
+  (the table) and ``lighting`` (:mod:`robodual.envs.variations`); the others are refused.
 
 The scripted expert (``robodual.envs.aloha_expert``) plans gripper poses from the object poses
 and turns them into joint targets with damped-least-squares inverse kinematics.
@@ -36,6 +38,7 @@ import numpy as np
 
 from robodual.envs.rendering import FastRenderer, ViewRenderers
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
+from robodual.envs.variations import SceneSpec, SceneVariations, check_supported, parse_variations, path_keep_out, visible_geoms
 
 __all__ = [
     "ENV_NAME",
@@ -197,6 +200,9 @@ class AlohaEnv(RobotEnv):
         max_episode_steps: truncation horizon (default 400).
         terminate_after_success: as for Meta-World: ``None`` never terminates on success,
             ``k`` terminates ``k`` steps after the first successful step.
+        variations: evaluation-time scene variations (``distractors``, ``background``,
+            ``lighting``), drawn from each episode's seed; after every reset
+            ``variation_params`` holds what was drawn.  None: the scene as always.
     """
 
     robot_type = "aloha"
@@ -213,9 +219,12 @@ class AlohaEnv(RobotEnv):
         image_size: int = 96,
         max_episode_steps: int | None = None,
         terminate_after_success: int | None = None,
+        variations: list[str] | str | None = None,
     ) -> None:
         import mujoco
 
+        self.variations = parse_variations(variations)
+        check_supported(ENV_NAME, self.variations)
         self.task = canonical_task(task)
         self.instruction = INSTRUCTIONS[self.task]
         cams = list(DEFAULT_CAMERAS if cameras is None else cameras)
@@ -245,6 +254,12 @@ class AlohaEnv(RobotEnv):
         self._views = ViewRenderers(m, CAMERAS)
         self._geom_names = [m.geom(i).name for i in range(m.ngeom)]
         self._reward_ids = self._contact_ids()
+        self.variation_params: dict[str, dict] = {}
+        self._scene_vars: SceneVariations | None = None
+        if self.variations:
+            self._scene_vars = SceneVariations(self.variations, m, self._scene_spec(), seed=int(seed))
+            if "distractors" in self.variations:
+                self._renderer.scene_hook = self._views.scene_hook = self._scene_vars.decorate
 
         self._rng = np.random.RandomState(int(seed))
         self._pending_seed: int | None = int(seed)
@@ -325,6 +340,30 @@ class AlohaEnv(RobotEnv):
         gl, gr = unnormalize_gripper_position(a[6]), unnormalize_gripper_position(a[13])
         self.data.ctrl[:] = np.concatenate([a[0:6], [gl, -gl], a[7:13], [gr, -gr]])
 
+    # ------------------------------------------------------------------ variations
+    def _scene_spec(self) -> SceneSpec:
+        """The table, the task objects and the free table area between the two arms."""
+        m = self.model
+        not_object = {0} | {b for b in range(m.nbody) if m.body(b).name in ("table", "midair", "vx300s_left",
+                                                                            "vx300s_right")}
+        table = [g for g in range(m.ngeom) if m.body(int(m.body_rootid[m.geom_bodyid[g]])).name == "table"]
+        objects = visible_geoms(m, [g for g in range(m.ngeom) if int(m.body_rootid[m.geom_bodyid[g]]) not in not_object])
+
+        def keep_out(data):
+            out = [(float(data.geom_xpos[g][0]), float(data.geom_xpos[g][1]), float(m.geom_rbound[g]) + 0.02)
+                   for g in objects]
+            mid = data.body("midair").xpos[:2]
+            out.append((float(mid[0]), float(mid[1]), 0.08))
+            for side in ("vx300s_left", "vx300s_right"):  # each arm's reach to the objects and the middle
+                base = data.body(side).xpos[:2]
+                for g in objects:
+                    out += path_keep_out([base, data.geom_xpos[g][:2], mid], 0.05)
+            return out
+
+        return SceneSpec(background={"table": visible_geoms(m, table)}, object_geoms=objects, cameras=[],
+                         table=(-0.35, 0.35, 0.30, 0.90, 0.0), keep_out=keep_out,
+                         geom_names={g: m.geom(g).name for g in objects})
+
     # ------------------------------------------------------------------ rendering
     def render(self, camera: str) -> np.ndarray:
         """``uint8 (S, S, 3)`` image of ``camera`` in the current state."""
@@ -349,11 +388,15 @@ class AlohaEnv(RobotEnv):
             seed = int(self._rng.randint(0, 2**31 - 1))
         self.seed = int(seed)
         mj, m, d = self._mujoco, self.model, self.data
+        if self._scene_vars is not None:  # defaults back, then this episode's model changes
+            self._scene_vars.begin(self.seed)
         mj.mj_resetData(m, d)
         d.qpos[:16] = START_ARM_POSE
         d.ctrl[:] = START_ARM_POSE
         d.qpos[16:] = sample_scene(self.task, self.seed)
         mj.mj_forward(m, d)
+        if self._scene_vars is not None:
+            self.variation_params = self._scene_vars.finish(d)
         self._t = 0
         self._first_success = None
         self._done = False

@@ -20,6 +20,8 @@ Design notes (measured on metaworld 3.1.1 / mujoco 3.3.0, CPU-only, EGL/llvmpipe
   and rotated by 180 degrees (a rotation, not a mirror, so left/right stay physically correct).
 * **Proprioception** is the robot's own state only: hand xyz + gripper opening (Meta-World's
   ``obs[0:4]``).  The full 39-d state (objects, goal) is kept privately for the scripted expert.
+* **Scene variations** (evaluation only, ``variations=[...]``): see :mod:`robodual.envs.variations`.
+  Meta-World supports all of them; without any, none of their code runs.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from robodual.envs.rendering import FastRenderer, ViewRenderers
 from robodual.envs.base import STATE_KEY, RobotEnv, image_key
 from robodual.envs.instructions import instruction_for
+from robodual.envs.variations import SceneSpec, SceneVariations, check_supported, parse_variations, path_keep_out, visible_geoms
 
 __all__ = [
     "ENV_NAME",
@@ -118,6 +121,9 @@ class MetaWorldEnv(RobotEnv):
             to ``max_episode_steps``); ``k`` -> ``terminated=True`` ``k`` steps after the first
             successful step (``0``: at the first success).  Collection uses a few extra steps so
             the demonstrations show the task being held in its solved state.
+        variations: evaluation-time scene variations (:data:`robodual.envs.variations.VARIATIONS`;
+            a list or a comma string), drawn from each episode's seed; after every reset
+            ``variation_params`` holds what was drawn.  None (collection): the scene as always.
     """
 
     robot_type = "sawyer"
@@ -134,10 +140,13 @@ class MetaWorldEnv(RobotEnv):
         image_size: int = 96,
         max_episode_steps: int = 500,
         terminate_after_success: int | None = None,
+        variations: list[str] | str | None = None,
     ) -> None:
         import mujoco
         from metaworld.policies import ENV_POLICY_MAP
 
+        self.variations = parse_variations(variations)
+        check_supported(ENV_NAME, self.variations)
         self.task = canonical_task(task)
         self.instruction = instruction_for(self.task)
         cams = list(DEFAULT_CAMERAS if cameras is None else cameras)
@@ -177,6 +186,13 @@ class MetaWorldEnv(RobotEnv):
         self._renderer = FastRenderer(env.model, self.image_size)
         self._views = ViewRenderers(env.model, CAMERAS)
         self._flip: dict[str, bool] = {}
+        self.variation_params: dict[str, dict] = {}
+        self._scene_vars: SceneVariations | None = None
+        if self.variations:
+            self._scene_vars = SceneVariations(self.variations, env.model, self._scene_spec(), seed=int(seed),
+                                               reset_env=env if "position" in self.variations else None)
+            if "distractors" in self.variations:
+                self._renderer.scene_hook = self._views.scene_hook = self._scene_vars.decorate
 
         self._pending_seed: int | None = int(seed)
         self._full_state: np.ndarray | None = None
@@ -184,6 +200,42 @@ class MetaWorldEnv(RobotEnv):
         self._first_success: int | None = None
         self._done = True
         self._closed = False
+
+    # ------------------------------------------------------------------ variations
+    def _scene_spec(self) -> SceneSpec:
+        """The surfaces, task object geoms and free table area of the Sawyer scene."""
+        mj, m = self._mujoco, self._env.model
+        root_of = lambda b: int(m.body_rootid[b])  # noqa: E731
+        named = {m.body(b).name: b for b in range(m.nbody)}
+        surfaces = {"table": "tablelink", "wall": "RetainingWall"}
+        not_object = {0} | {named[n] for n in ("tablelink", "RetainingWall", "base", "mocap") if n in named}
+        by_root: dict[str, list[int]] = {"table": [], "wall": [], "floor": [], "object": []}
+        for g in range(m.ngeom):
+            root = root_of(int(m.geom_bodyid[g]))
+            if root == 0:
+                by_root["floor"].append(g)
+            for surface, body in surfaces.items():
+                if body in named and root == named[body]:
+                    by_root[surface].append(g)
+            if root not in not_object:
+                by_root["object"].append(g)
+        objects = visible_geoms(m, by_root["object"])
+        cams = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_CAMERA, c) for c in self.camera_names]
+        env = self._env
+
+        def keep_out(data):
+            out = [(float(data.geom_xpos[g][0]), float(data.geom_xpos[g][1]), min(float(m.geom_rbound[g]), 0.2))
+                   for g in objects]
+            hand = data.body("hand").xpos[:2]
+            objs = np.asarray(env._get_pos_objects(), dtype=np.float64).reshape(-1, 3)[:, :2]
+            goal = np.asarray(env._target_pos, dtype=np.float64)[:2]
+            out.append((float(hand[0]), float(hand[1]), 0.08))
+            out.append((float(goal[0]), float(goal[1]), 0.06))
+            return out + path_keep_out([hand, *objs, goal], 0.06)
+
+        return SceneSpec(background={k: visible_geoms(m, by_root[k]) for k in ("table", "floor", "wall")},
+                         object_geoms=objects, cameras=cams, table=(-0.55, 0.55, 0.30, 0.95, 0.0),
+                         keep_out=keep_out, geom_names={g: m.geom(g).name for g in objects})
 
     # ------------------------------------------------------------------ rendering
     def camera_upside_down(self, camera: str) -> bool:
@@ -216,6 +268,9 @@ class MetaWorldEnv(RobotEnv):
         if seed is None:
             seed, self._pending_seed = self._pending_seed, None
         env = self._env
+        sv = self._scene_vars
+        if sv is not None:  # defaults back, then this episode's model changes and position sampler
+            sv.begin(int(seed) if seed is not None else sv.next_seed())
         if seed is not None:
             env.seed(int(seed))
         env.reset()
@@ -225,6 +280,8 @@ class MetaWorldEnv(RobotEnv):
         env._prev_obs = env._get_curr_obs_combined_no_goal()
         space = env.sawyer_observation_space
         self._full_state = np.clip(env._get_obs(), space.low, space.high).astype(np.float64)
+        if sv is not None:
+            self.variation_params = sv.finish(env.data)
         self._t = 0
         self._first_success = None
         self._done = False

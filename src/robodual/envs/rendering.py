@@ -4,6 +4,10 @@ One `mujoco.Renderer` per environment, created on first use, at the requested si
 multisampling, shadows, reflections and skybox off (several times faster on CPU than MuJoCo's
 defaults). Live renderers are closed before MuJoCo's EGL display is torn down at interpreter
 exit (otherwise Renderer.__del__ prints EGL errors at shutdown).
+
+``scene_hook`` (None by default: nothing else runs) is called with the renderer's ``mjvScene``
+after ``update_scene`` and before drawing: evaluation's visual-only distractors
+(``envs.variations``) are added there, so the physics never sees them.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ class ViewRenderers:
     def __init__(self, model, cameras: list[str]):
         self.model, self.cameras = model, list(cameras)
         self._by_size: dict[int, FastRenderer] = {}
+        self.scene_hook = None  # passed on to each renderer (see the module docstring)
 
     def render(self, data, camera: str, size: int) -> np.ndarray:
         if camera not in self.cameras:
@@ -43,7 +48,9 @@ class ViewRenderers:
             raise ValueError(f"view size must be >= 8 pixels, got {size}")
         if size not in self._by_size:
             self._by_size[size] = FastRenderer(self.model, size)
-        return self._by_size[size].render(data, camera)
+        r = self._by_size[size]
+        r.scene_hook = self.scene_hook
+        return r.render(data, camera)
 
     def close(self) -> None:
         for r in self._by_size.values():
@@ -60,6 +67,7 @@ class FastRenderer:
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.size)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.size)
         self._renderer = None
+        self.scene_hook = None  # called with the mjvScene after update_scene (module docstring)
         _LIVE.add(self)
 
     def _ensure(self):
@@ -79,6 +87,8 @@ class FastRenderer:
         """``uint8 (S, S, 3)`` image of ``camera`` in state ``data``."""
         r = self._ensure()
         r.update_scene(data, camera=camera)
+        if self.scene_hook is not None:
+            self.scene_hook(r.scene)
         return np.ascontiguousarray(r.render(), dtype=np.uint8)
 
     def close(self) -> None:

@@ -26,6 +26,11 @@ class EvalConfig:
         opposite: also run each shared-scene task's scene (drawer, door, window open/close) with
             its opposite task's instructions (from --instructions) and report in eval_info.json
             "opposite" how often the policy did the scene's task instead of what it was told.
+        variations: comma list of scene variations to evaluate under (position, distractors,
+            background, object-appearance, lighting, camera; ALOHA: distractors, background,
+            lighting), each drawn from the episode's seed (see docs/generalization.md);
+            eval_info.json records them ("variations", "variation_ranges") and each episode's
+            drawn "variation_params". Not with --opposite.
         max_steps: steps per episode (default: the env's).
         videos: episodes per task to record (the first ones), as videos/<task>_ep<i>_seed<seed>.mp4.
         video_size: side in pixels of the videos' viewing camera; the policy's own view, upscaled to
@@ -66,6 +71,7 @@ class EvalConfig:
     seeds: str | None = None
     instructions: str = "train"
     opposite: bool = False
+    variations: str | None = None
     max_steps: int | None = None
     videos: int = 1
     video_size: int = 256
@@ -121,6 +127,20 @@ class EvalConfig:
             self.instructions = "train"
         need(isinstance(self.instructions, str) and self.instructions.strip() != "", "instructions",
              "train, heldout, phrasings or a JSON file")
+        if isinstance(self.variations, (list, tuple)):
+            self.variations = ",".join(str(v) for v in self.variations)
+        if self.variations is not None:
+            from ..envs.variations import check_supported, parse_variations
+
+            try:
+                names = parse_variations(self.variations)
+                check_supported(self.env, names)
+            except ValueError as e:
+                raise ValueError(f"eval config: variations: {e}") from None
+            self.variations = ",".join(names) or None  # canonical: the same variations, the same value
+            if self.variations and self.opposite:
+                raise ValueError("eval config: --opposite runs its opposite-task scenes without scene variations; "
+                                 "evaluate --variations and --opposite in separate runs")
 
     @property
     def dual_flags(self) -> dict:
@@ -245,6 +265,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         policy, env_name=cfg.env, tasks=tasks, episodes=cfg.episodes, out=cfg.out,
         seeds=seeds, instructions=texts, max_steps=cfg.max_steps, videos=cfg.videos,
         num_envs=cfg.num_envs, video_size=cfg.video_size, video_camera=cfg.video_camera, extra=extra,
+        variations=cfg.variations,
     )
     if cfg.opposite:
         # a file: its entries for the opposite tasks (those not in it: their training instruction)

@@ -6,7 +6,9 @@ older than its staleness limit), "per_task" (pc_success, n_episodes, successes, 
 percent, avg_sum_reward, avg_steps, video_paths, and "per_instruction": {instruction: {n,
 successes, pc_success, ci95}}), "overall" (pc_success, n_episodes, successes, ci95,
 avg_sum_reward, eval_s), "env", "num_envs" (environments stepped together), "video" (camera,
-size), and, from `robodual eval`, "instructions" (the set or file used)
+size), "variations" (the scene variations of `envs.variations`, [] for none) with, when there are
+any, "variation_ranges" (their stated ranges) and each per-episode record's "variation_params"
+(what its seed drew), and, from `robodual eval`, "instructions" (the set or file used)
 and "opposite" (see `evaluation.robustness`)."""
 
 from __future__ import annotations
@@ -135,15 +137,18 @@ def check_compatible(policy, env) -> None:
 
 
 @contextmanager
-def task_envs(policy, env_name: str, task: str, n: int, *, seed: int, image_size: int | None = None):
+def task_envs(policy, env_name: str, task: str, n: int, *, seed: int, image_size: int | None = None,
+              variations: list[str] | None = None):
     """`n` environments of `task`, made for `policy`'s cameras at `image_size` (None: the policy's)
-    and checked against its action and proprio dimensions; all are closed on leaving, whatever
-    happens inside. What an evaluation of one task steps together (`vector.run_episodes`)."""
+    with the scene variations `variations` (None or []: none), and checked against its action and
+    proprio dimensions; all are closed on leaving, whatever happens inside. What an evaluation of
+    one task steps together (`vector.run_episodes`)."""
     cams, size = policy_cameras(policy), image_size or policy.image_size
+    kw = {"variations": list(variations)} if variations else {}  # none: the env exactly as collection built it
     envs = []
     try:
         for _ in range(n):
-            envs.append(make_env(env_name, task, seed=seed, cameras=cams, image_size=size))
+            envs.append(make_env(env_name, task, seed=seed, cameras=cams, image_size=size, **kw))
         check_compatible(policy, envs[0])
         yield envs
     finally:
@@ -187,6 +192,7 @@ def evaluate(
     num_envs: int = 1,
     video_size: int = 256,
     video_camera: str | None = None,
+    variations: str | list[str] | None = None,
 ) -> dict:
     """Roll out `policy` for `episodes` episodes of each task and write `out/eval_info.json`.
 
@@ -196,8 +202,14 @@ def evaluate(
     across them (`evaluation.vector`; 1: one after the other, the same results). The first
     `videos` episodes of each task are recorded to `videos/<task>_ep<i>_seed<seed>.mp4`: the
     env's viewing camera `video_camera` (None: the env's default) at `video_size` pixels beside
-    the policy's view. A policy with a `summary()` (a runtime) adds its timing summary under
-    "runtime"; `extra` is added as is."""
+    the policy's view. `variations` (names of `envs.variations.VARIATIONS`, a list or a comma
+    string): the scene variations every environment applies, drawn from each episode's seed; an
+    unknown name, or one the env does not support, is refused before anything runs. A policy with
+    a `summary()` (a runtime) adds its timing summary under "runtime"; `extra` is added as is."""
+    from ..envs.variations import check_supported, describe, parse_variations
+
+    names = parse_variations(variations)
+    check_supported(env_name, names)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = seeds if seeds is not None else parse_seeds(None, episodes)
@@ -212,13 +224,15 @@ def evaluate(
             raise ValueError(f"--video-camera: {env_name} has no camera {video_camera!r}; valid cameras: {valid}")
     frame = video_frames(policy, env_name, video_camera, video_size) if videos else None
     results: list[EpisodeResult] = []
+    drawn: list[dict] = []  # each result's variation_params
     view_cameras: list[str] = []
     t0 = time.perf_counter()
     bar = tqdm(total=episodes * len(tasks), desc="eval", disable=not progress, dynamic_ncols=True)
     ctl = Controllers(policy, min(num_envs, episodes))
     try:
         for task in tasks:
-            with task_envs(policy, env_name, task, min(num_envs, episodes), seed=seeds[0], image_size=image_size) as envs:
+            with task_envs(policy, env_name, task, min(num_envs, episodes), seed=seeds[0], image_size=image_size,
+                           variations=names) as envs:
                 env = envs[0]
                 if frame is not None:
                     view_cameras.append(video_camera or env.view_camera)
@@ -242,6 +256,7 @@ def evaluate(
                     res = episode_result(task, o)
                     res.video = paths.get(o.episode.index)
                     results.append(res)
+                    drawn.append(o.variation_params)
         summary = ctl.summary()
     finally:
         ctl.close()
@@ -249,6 +264,11 @@ def evaluate(
     info = summarize(results, time.perf_counter() - t0)
     info["env"] = env_name
     info["num_envs"] = int(num_envs)
+    info["variations"] = names
+    if names:
+        info["variation_ranges"] = describe(names)
+        for rec, params in zip(info["per_episode"], drawn):
+            rec["variation_params"] = params
     if videos:
         info["video"] = {"camera": (view_cameras or [video_camera])[0], "size": int(video_size),
                          "layout": "viewing camera | policy view (upscaled)"}

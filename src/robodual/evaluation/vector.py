@@ -11,7 +11,8 @@ evaluation; any number gives the same episodes, since nothing is shared between 
   state;
 * the sampling noise of an episode comes from a generator seeded with the episode's seed, so an
   episode's actions depend on its seed alone, not on which episodes ran before it or beside it;
-* a Meta-World or ALOHA scene depends on the reset seed alone.
+* a Meta-World or ALOHA scene depends on the reset seed alone (and so do its scene variations,
+  `envs.variations`: each outcome keeps the env's `variation_params` of its episode).
 
 So per-episode successes, steps and actions equal the serial run's up to float rounding of the
 batched model (tested). A dual policy on simulated time with *measured* generalist latencies
@@ -56,6 +57,7 @@ class EpisodeOutcome:
     held_ticks: int = 0  # ticks the policy raised a fault (stale generalist) and the robot held
     frames: list = field(default_factory=list)
     actions: list = field(default_factory=list)  # the actions sent, when asked for (tests)
+    variation_params: dict = field(default_factory=dict)  # the env's scene variations of this episode
 
 
 class Controllers:
@@ -169,7 +171,9 @@ def run_episodes(
     def start(i: int) -> None:
         ep = queue.popleft()
         controllers.reset(i, ep.seed)
-        running[i] = (EpisodeOutcome(ep), envs[i].reset(seed=ep.seed), None)
+        obs = envs[i].reset(seed=ep.seed)
+        out = EpisodeOutcome(ep, variation_params=dict(getattr(envs[i], "variation_params", None) or {}))
+        running[i] = (out, obs, None)
 
     for i in range(min(len(envs), len(queue))):
         start(i)

@@ -197,6 +197,10 @@ class EvalSpec:
             shared-scene task's scene (drawer, door, window open/close) with its opposite task's
             instructions of that set, and report how often the policy did the scene's task instead
             (`robodual eval --opposite`); needs a task with an opposite in [data].tasks.
+        variations: scene variations every evaluation runs under (`robodual eval --variations`): a
+            list of names or a comma string (position, distractors, background, object-appearance,
+            lighting, camera; docs/generalization.md); unset: the clean scene (and the hashes of
+            evaluations without variations). Not with opposite.
     """
 
     episodes: int = 20
@@ -208,11 +212,25 @@ class EvalSpec:
     control_hz: float = 20.0
     generalist_latency: float | None = None
     opposite: bool = False
+    variations: list[str] | None = None
 
     def __post_init__(self) -> None:
         w = "eval."
         if not isinstance(self.opposite, bool):
             _fail(w, "opposite", "true or false", self.opposite)
+        if self.variations is not None:
+            from ..envs.variations import VARIATIONS, parse_variations
+
+            v = self.variations
+            if not (isinstance(v, str) or (isinstance(v, list) and all(isinstance(x, str) for x in v))):
+                _fail(w, "variations", f"a list of variation names ({', '.join(VARIATIONS)})", v)
+            try:
+                self.variations = parse_variations(v) or None
+            except ValueError as e:
+                raise ValueError(f"experiment config: {w}variations: {e}") from None
+            if self.variations and self.opposite:
+                raise ValueError("experiment config: eval.variations and eval.opposite cannot be combined (the "
+                                 "opposite-task runs use the clean scene)")
         if not (_is_int(self.episodes) and self.episodes > 0):
             _fail(w, "episodes", "an integer > 0", self.episodes)
         if not (_is_int(self.seed_start) and self.seed_start >= 0):

@@ -321,8 +321,13 @@ class Plan:
             params["staleness_limit"] = p.staleness_limit
         if e.opposite and spec != e.instructions[0]:
             params["opposite"] = True  # set only when on: the other evaluations keep their hashes
+        if e.variations:
+            params["variations"] = ",".join(e.variations)  # set only when given, as above
+        resolved = resolved_eval(params)
+        if "variations" not in params:  # the field's default (None) is left out: unchanged hashes
+            resolved["eval"].pop("variations", None)
         return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",
-                    units=e.episodes * len(cfg.data.tasks), resolved=resolved_eval(params))
+                    units=e.episodes * len(cfg.data.tasks), resolved=resolved)
 
     def write(self, root: Path) -> None:
         """plan.json and config.json, and each pending step's step.json."""

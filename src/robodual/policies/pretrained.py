@@ -34,13 +34,14 @@ POLICY_SUBDIR = "pretrained_model"
 def resolve_policy_dir(path: str | Path) -> Path:
     """A policy directory, a training run whose latest checkpoint holds one, or the name of a
     policy shipped with robodual (`policies.shipped`, e.g. "tiny-mt50"; a path that exists wins)."""
-    from . import shipped
+    from .shipped import is_name, shipped_names, shipped_policy_dir
 
-    if shipped.is_name(path):
-        if str(path) in shipped.shipped_names():
-            return shipped.shipped_policy_dir(str(path))
-        raise FileNotFoundError(f"{str(path)!r} is neither a policy or training-run directory nor the name of a "
-                                f"shipped policy (shipped: {', '.join(shipped.shipped_names()) or 'none'})")
+    if is_name(path):
+        if str(path) in shipped_names():
+            return shipped_policy_dir(str(path))
+        raise FileNotFoundError(f"{str(path)!r} is neither a policy directory (with {CONFIG_NAME}) nor a training "
+                                f"run with checkpoints, nor the name of a shipped policy (shipped: "
+                                f"{', '.join(shipped_names()) or 'none'})")
     path = Path(path)
     if (path / CONFIG_NAME).is_file():
         return path
