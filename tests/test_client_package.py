@@ -15,12 +15,13 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT = ROOT / "packages" / "robodual-client"
 
 ROBOT = r"""
 import json, sys
-import pytest
 import numpy as np
 from robodual_client import PolicyClient
 
