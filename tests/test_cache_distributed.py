@@ -7,8 +7,8 @@ import os
 import traceback
 from pathlib import Path
 
-import pytest
 import numpy as np
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp

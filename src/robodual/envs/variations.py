@@ -383,7 +383,7 @@ class SceneVariations:
                 alpha = _effective_rgba(m, g)[3]
                 m.geom_matid[g] = -1
                 m.geom_rgba[g] = [*rgb, alpha]
-            out[surface] = {"colour": names[k], "rgb": list(rgb)}
+            out[surface] = {"colour": names[k], "rgb": _round(rgb, 3)}
         return out
 
     def _object_appearance(self, rng: np.random.Generator) -> dict:
