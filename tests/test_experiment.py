@@ -59,7 +59,10 @@ def tiny(tmp_path_factory):
      "a [pretrain] section"),
     (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][0].update(pretrain={"steps": 2})),
      "policy 'specialist': pretrain must be absent for a specialist or dual policy"),
-    (lambda r: r["policy"][1]["train"].update(init_from="x"), "policy 'generalist': train.init_from must be left out"),
+    (lambda r: r["policy"][0]["train"].update(init_from="x"), "policy 'specialist': train.init_from must be a shipped "
+     "generalist's name"),
+    (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][1].update(pretrain={"steps": 2}),
+                r["policy"][1]["train"].update(init_from="x")), "train.init_from must be a shipped generalist's name"),
     (lambda r: (r.update(pretrain={"tasks": ["reach"]}), r["policy"][1].update(pretrain={"steps": 2})),
      "policy 'generalist': train config: chunk_size must be unset with init_from"),  # fine-tuning keeps the pretrained config
     (lambda r: r.update(pretrain={"tasks": [], "episodes": 1}), "pretrain.tasks must be a non-empty list"),

@@ -74,3 +74,35 @@ def test_fine_tuning_starts_from_a_shipped_generalist_by_name(store, tmp_path):
     assert all(torch.equal(v, base.generalist.state_dict()[k]) for k, v in task.model.state_dict().items())
     final = tg.train_generalist(tc, progress=False)
     assert from_pretrained(final).extra["init_from"] == "tiny-test"
+
+
+def test_an_experiment_fine_tuning_a_shipped_generalist_hashes_its_weights(store, generalist):
+    """A generalist row with init_from = a shipped name: its step's hash covers the shipped
+    weights, so new weights rerun it and everything downstream."""
+    import tomllib
+
+    from experiment_fixtures import TINY_TOML
+    from robodual.experiment import Plan, parse_config
+
+    raw = tomllib.loads(TINY_TOML)
+    gen = next(p for p in raw["policy"] if p["kind"] == "generalist")
+    gen["train"] = {"steps": 2, "batch_size": 4, "save_every": 2, "logger": "none", "init_from": "tiny-test"}
+
+    def hashes():
+        shipped._verified.cache_clear()
+        return {s.title: s.hash for s in Plan(parse_config(raw)).steps}
+
+    before = hashes()
+    card = {"tasks": ["push"], "steps": 3}  # new weights: a further-trained generalist
+    from robodual.training.config import GeneralistTrainConfig as G
+
+    tc = G(dataset=str(generalist.parents[3] / "ds"), out=str(store.parent / "more"), steps=3, batch_size=4,
+           save_every=3, logger="none", init_from=str(generalist))
+    shipped.write_shipped(tg.train_generalist(tc, progress=False), "tiny-test", card, "# tiny-test\n", root=store)
+    after = hashes()
+    changed = {t for t in before if before[t] != after[t]}
+    assert any(t.startswith("train generalist") for t in changed)
+    assert any(t.startswith("eval dual") for t in changed) and not any(t.startswith("collect") for t in changed)
+    gen["train"]["init_from"] = "nope"
+    with pytest.raises(ValueError, match="init_from 'nope'.*shipped: tiny-test"):
+        Plan(parse_config(raw))

@@ -6,15 +6,15 @@ import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler, EulerDiscreteScheduler
 
-from robodual.specialist.schedulers import DDIMScheduler as NextStepDDIM
 
 from robodual.policies.conditioning import shifted_window
 from robodual.records import SpecialistCondition
 from robodual.specialist.aggregation import TemporalAggregator
 from robodual.specialist.configuration import SpecialistConfig, SensorConfig, cpu, paper, preset
-from robodual.specialist import diffusion
+from robodual.specialist import diffusion, inference
 from robodual.specialist.diffusion import condition_drops, guidance_drop, guided, make_scheduler, sample, training_loss
 from robodual.specialist.modeling import SpecialistModel
+from robodual.specialist.schedulers import DDIMScheduler as NextStepDDIM
 
 
 def tiny_cfg(**kw) -> SpecialistConfig:
@@ -619,3 +619,36 @@ def test_unguided_steps_run_the_conditional_rows_alone(generalist, monkeypatch):
             torch.testing.assert_close(alone, denoise(noise, ts[i].expand(2), enc.head(2)), rtol=1e-4, atol=1e-5)
         with pytest.raises(ValueError, match="branches must be 1 to 2"):
             call(den, 0, noise, 3)
+
+
+@pytest.mark.parametrize("how", ["cross_attention", "film", "in_context"])
+def test_each_latent_conditioning_method_reads_the_valid_latents_only(how):
+    """The paper's conditioning-method ablation: the latents condition the DiT through
+    cross-attention (the paper's), FiLM on the adaLN condition, or in-context self-attention
+    keys. Each is read (other latents, other output), masked tokens are not, a dropped latent
+    condition (guidance) is its null, and only cross-attention runs on the fast path."""
+    cfg = tiny_cfg(latent_conditioning=how)
+    model = SpecialistModel(cfg).eval()
+    randomize(model, seed=3)
+    cond = make_cond()
+    noisy, t = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1)), torch.tensor([50, 50])
+    with torch.no_grad():
+        base = model(noisy, t, cond)
+        other = dataclasses.replace(cond, latents=cond.latents + 1.0)
+        assert (model(noisy, t, other) - base).abs().max() > 1e-3  # the latents are read
+        masked = cond.latents.clone()
+        masked[0, -2:] = 100.0  # row 0's last two tokens are padding
+        out = model(noisy, t, dataclasses.replace(cond, latents=masked))
+        torch.testing.assert_close(out[0], base[0], rtol=1e-5, atol=1e-5)
+        dropped = model(noisy, t, cond, drop={"latents": torch.tensor([True, True])})
+        also = model(noisy, t, other, drop={"latents": torch.tensor([True, True])})
+        torch.testing.assert_close(dropped, also, rtol=1e-5, atol=1e-5)  # dropped: whatever the latents were
+    assert (inference.supports(model, make_scheduler(cfg)) is None) == (how == "cross_attention")
+    out = sample(model, make_scheduler(cfg), cond, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, 6, 3) and torch.isfinite(out).all()
+    loss = training_loss(model, cfg, make_scheduler(cfg), torch.rand(2, 6, 3) * 2 - 1, cond)
+    loss.backward()
+    name = {"cross_attention": "blocks.0.cross_attn.kv", "film": "latent_film.1", "in_context": "blocks.0.self_attn.qkv"}[how]
+    assert dict(model.named_parameters())[name + ".weight"].grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="latent_conditioning must be one of"):
+        tiny_cfg(latent_conditioning="concat")

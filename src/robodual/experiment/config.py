@@ -24,7 +24,7 @@ from typing import Any
 
 POLICY_KINDS = ("specialist", "generalist", "dual")
 #: train-table keys the experiment sets itself (per step), never the user.
-RESERVED_TRAIN_KEYS = ("dataset", "out", "generalist", "cache", "device", "threads", "init_from")
+RESERVED_TRAIN_KEYS = ("dataset", "out", "generalist", "cache", "device", "threads")
 
 
 def _fail(where: str, name: str, expected: str, value: Any) -> None:
@@ -385,13 +385,17 @@ class PolicySpec:
         bad = sorted(set(self.train) & set(RESERVED_TRAIN_KEYS))
         if bad:
             _fail(w, f"train.{bad[0]}", "left out (the experiment sets it)", self.train[bad[0]])
+        init = self.train.get("init_from")
+        if init is not None and (self.kind != "generalist" or self.pretrain is not None or not isinstance(init, str)):
+            _fail(w, "train.init_from", "a shipped generalist's name (e.g. 'tiny-mt50') or a generalist directory, "
+                  "for a generalist policy without a pretrain table (which sets it itself)", init)
         if self.pretrain is not None:
             if self.kind != "generalist":
                 _fail(w, "pretrain", "absent for a specialist or dual policy (only a generalist is pretrained)",
                       self.pretrain)
             if not isinstance(self.pretrain, dict):
                 _fail(w, "pretrain", "a table of training settings", self.pretrain)
-            bad = sorted(set(self.pretrain) & set(RESERVED_TRAIN_KEYS))
+            bad = sorted(set(self.pretrain) & set(RESERVED_TRAIN_KEYS + ("init_from",)))
             if bad:
                 _fail(w, f"pretrain.{bad[0]}", "left out (the experiment sets it)", self.pretrain[bad[0]])
             self.train_config("<dataset>", "<out>", table=self.pretrain)

@@ -56,6 +56,17 @@ def function_defaults(fn) -> dict:
                   if p.default is not inspect.Parameter.empty})
 
 
+def init_fingerprint(init_from: str) -> str:
+    """The fingerprint of the generalist a run fine-tunes from (a shipped name or a directory)."""
+    from ..generalist.fingerprint import generalist_fingerprint
+    from ..policies.pretrained import resolve_policy_dir
+
+    try:
+        return generalist_fingerprint(resolve_policy_dir(init_from))
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(f"experiment config: init_from {init_from!r}: {e}") from None
+
+
 def resolved_eval(params: dict) -> dict:
     """The evaluation config an eval step runs with, every default resolved (an unset override,
     such as the guidance scale, is the checkpoint's, which the training step's hash covers)."""
@@ -254,7 +265,10 @@ class Plan:
                                                         resolved=resolved_training(ft, d.cameras, d.image_size,
                                                                                    pretrained=True)), label)
                     continue
-                resolved = resolved_training(train, d.cameras, d.image_size)
+                init = getattr(train, "init_from", None)
+                resolved = resolved_training(train, d.cameras, d.image_size, pretrained=init is not None)
+                if init is not None:  # fine-tuned from a shipped or saved generalist: its weights are an input
+                    resolved["init"] = init_fingerprint(init)
                 if p.kind == "generalist":
                     trained[p.name, n] = self._add(Step("train_generalist", {"train": params}, {"data": subsets[n]},
                                                         title=f"train generalist {p.name} @ {n}",

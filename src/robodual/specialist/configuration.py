@@ -18,6 +18,7 @@ GUIDABLE = ("proprio", "latents", "generalist_actions")
 PREDICTION_TYPES = ("sample", "epsilon", "v_prediction")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
+LATENT_CONDITIONINGS = ("cross_attention", "film", "in_context")
 # The spacing a config saved before `timestep_spacing` existed was sampled with: the scheduler
 # class's own default (diffusers' DDIM and DDPM: "leading"; DPM-Solver, Euler, UniPC: "linspace").
 _LEGACY_SPACING = {"DDIMScheduler": "leading", "DDPMScheduler": "leading", "DPMSolverMultistepScheduler": "linspace"}
@@ -205,7 +206,14 @@ class SpecialistConfig:
         use_proprio: condition on the proprio state (MLP + time embedding -> adaLN, section 3.2).
         use_sensors: condition on the sensors' resampled tokens (cross-attention).
         use_latents: condition on generalist latents, or the instruction's text embedding in a
-            specialist-only policy (cross-attention).
+            specialist-only policy (how: `latent_conditioning`).
+        latent_conditioning: how the latents condition the DiT: "cross_attention" (paper: they
+            are keys and values of every block's cross-attention, beside the sensor tokens),
+            "film" (their masked mean, through an MLP, is added to the adaLN condition vector, as
+            the proprio state is) or "in_context" (they are keys and values of every block's
+            self-attention, before the action tokens, which all see them); the paper's ablation of
+            the conditioning method (Fig. abl_conditioning (c)). Only "cross_attention" runs on
+            the fast path and the ONNX graph; the others sample eagerly.
         use_generalist_actions: condition on the generalist's discretised actions, concatenated
             with the noisy actions (section 3.2).
         latent_dim: width of the latent condition tokens (the generalist's hidden size, or the
@@ -297,6 +305,7 @@ class SpecialistConfig:
     use_sensors: bool = True
     use_latents: bool = True
     use_generalist_actions: bool = True
+    latent_conditioning: str = "cross_attention"
     latent_dim: int = 384
     noise_scheduler_type: str = "DDIM"
     num_train_timesteps: int = 100
@@ -337,6 +346,8 @@ class SpecialistConfig:
         if len(self.betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in self.betas):
             _fail(owner, "betas", "two numbers in [0, 1)", self.betas)
         _bool(owner, self, "use_proprio", "use_sensors", "use_latents", "use_generalist_actions", "clip_sample")
+        if self.latent_conditioning not in LATENT_CONDITIONINGS:
+            _fail(owner, "latent_conditioning", f"one of {LATENT_CONDITIONINGS}", self.latent_conditioning)
         _probability(owner, self, "dropout", "uncond_prob", "proprio_drop_prob", "latents_drop_prob",
                      "generalist_actions_drop_prob")
         s = self.uncond_stale_prob  # a share of the unconditional samples: 1 (always stale) is allowed

@@ -99,6 +99,9 @@ class ControlStep(nn.Module):
 
 def config_refusal(cfg: SpecialistConfig) -> str | None:
     """Why a specialist with this config has no graph (None: it can have one)."""
+    if cfg.use_latents and cfg.latent_conditioning != "cross_attention":
+        return (f"latent_conditioning is {cfg.latent_conditioning!r}; the graph covers the paper's cross-attention "
+                "only")
     for s in cfg.sensors if cfg.use_sensors else []:
         if s.encoder != "vit":
             return (f"sensor {s.name!r} uses encoder={s.encoder!r} (a frozen Hugging Face model from "

@@ -107,6 +107,9 @@ def _model_reason(model: nn.Module) -> str | None:
         return f"the model is a {type(model).__name__}, not a plain SpecialistModel"
     if model.training and model.cfg.dropout > 0:
         return "the model is in training mode with dropout > 0"
+    if model.cfg.use_latents and model.cfg.latent_conditioning != "cross_attention":
+        return (f"latent_conditioning is {model.cfg.latent_conditioning!r}; the fast path covers the paper's "
+                "cross-attention only")
     if nn.modules.module._global_forward_hooks or nn.modules.module._global_forward_pre_hooks:
         return "global forward hooks are registered"
     parts = [model, model.action_in, model.time_mlp, model.final_ada, model.final_norm, model.action_out]

@@ -60,13 +60,30 @@ class SelfAttention(nn.Module):
         self.rope = RotaryEmbedding(width // heads)
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def prefix_kv(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of condition tokens placed before the action tokens (in-context
+        conditioning); no RoPE: they have no position on the action axis."""
+        B, L, W = tokens.shape
+        _, k, v = self.qkv(tokens).view(B, L, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: torch.Tensor, prefix: tuple | None = None, prefix_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """prefix: (keys, values) of condition tokens every action token also attends to, with
+        `prefix_mask` (B, L) bool, True = attend (in-context conditioning)."""
         B, T, W = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
         q, k = self.rope(q), self.rope(k)
-        y = F.scaled_dot_product_attention(
-            q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
-        )
+        drop = self.dropout if self.training else 0.0
+        if prefix is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=drop)
+        else:
+            pk, pv = prefix
+            if pk.shape[0] != B:
+                pk, pv = pk.expand(B, -1, -1, -1), pv.expand(B, -1, -1, -1)
+            causal = torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
+            mask = torch.cat([prefix_mask[:, None, :].expand(B, T, -1), causal.expand(B, T, T)], dim=-1)
+            y = F.scaled_dot_product_attention(q, torch.cat([pk, k], 2), torch.cat([pv, v], 2),
+                                               attn_mask=mask[:, None], dropout_p=drop)
         return self.proj(y.transpose(1, 2).reshape(B, T, W))
 
 
@@ -265,9 +282,10 @@ class DiTBlock(nn.Module):
         self.mlp = MLP(width, mlp_ratio, dropout=dropout)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, kv: KV, key_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, c: torch.Tensor, kv: KV, key_mask: torch.Tensor,
+                prefix: KV | None = None, prefix_mask: torch.Tensor | None = None) -> torch.Tensor:
         s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(c).chunk(9, dim=-1)
-        x = x + g1[:, None] * self.self_attn(modulate(self.norm1(x), s1, b1))
+        x = x + g1[:, None] * self.self_attn(modulate(self.norm1(x), s1, b1), prefix, prefix_mask)
         x = x + g2[:, None] * self.cross_attn(modulate(self.norm2(x), s2, b2), kv, key_mask)
         x = x + g3[:, None] * self.mlp(modulate(self.norm3(x), s3, b3))
         return x
@@ -282,23 +300,30 @@ class EncodedCondition:
     context_kv: list[KV]  # per block, keys/values of the context tokens
     gen_actions: torch.Tensor | None  # (B, k_s, A)
     gen_mask: torch.Tensor | None  # (B, k_s) bool
+    prefix_kv: list[KV] | None = None  # in-context latents: per block, self-attention keys/values
+    prefix_mask: torch.Tensor | None = None  # (B, L) bool
 
     def head(self, n: int) -> "EncodedCondition":
         """The first n rows: with both guidance branches stacked, n = B gives the conditional one."""
         cut = lambda a: None if a is None else a[:n]  # noqa: E731
         return EncodedCondition(cond_vec=self.cond_vec[:n], context_mask=self.context_mask[:n],
                                 context_kv=[(k[:n], v[:n]) for k, v in self.context_kv],
-                                gen_actions=cut(self.gen_actions), gen_mask=cut(self.gen_mask))
+                                gen_actions=cut(self.gen_actions), gen_mask=cut(self.gen_mask),
+                                prefix_kv=None if self.prefix_kv is None else [(k[:n], v[:n]) for k, v in self.prefix_kv],
+                                prefix_mask=cut(self.prefix_mask))
 
     def repeat_for_guidance(self, uncond: "EncodedCondition") -> "EncodedCondition":
         """Stack the conditional and unconditional branches along the batch."""
         cat = lambda a, b: None if a is None else torch.cat([a, b])  # noqa: E731
+        pairs = lambda a, b: [(torch.cat([k, k2]), torch.cat([v, v2])) for (k, v), (k2, v2) in zip(a, b)]  # noqa: E731
         return EncodedCondition(
             cond_vec=torch.cat([self.cond_vec, uncond.cond_vec]),
             context_mask=torch.cat([self.context_mask, uncond.context_mask]),
-            context_kv=[(torch.cat([k, k2]), torch.cat([v, v2])) for (k, v), (k2, v2) in zip(self.context_kv, uncond.context_kv)],
+            context_kv=pairs(self.context_kv, uncond.context_kv),
             gen_actions=cat(self.gen_actions, uncond.gen_actions),
             gen_mask=cat(self.gen_mask, uncond.gen_mask),
+            prefix_kv=None if self.prefix_kv is None else pairs(self.prefix_kv, uncond.prefix_kv),
+            prefix_mask=cat(self.prefix_mask, uncond.prefix_mask),
         )
 
 
@@ -328,6 +353,9 @@ class SpecialistModel(nn.Module):
                 self.sensors[sensor_key(s.name)] = SensorEncoder(s, W)
         if cfg.use_latents:
             self.latent_proj = nn.Linear(cfg.latent_dim, W)
+            if cfg.latent_conditioning == "film":  # pooled latents -> the adaLN condition vector
+                self.latent_film = nn.Sequential(nn.SiLU(), nn.Linear(W, W))
+                self.null_latent = nn.Parameter(torch.zeros(W))
         # An always-visible register token keeps cross-attention defined when every other key is masked.
         self.register = nn.Parameter(torch.randn(1, 1, W) * 0.02)
         self.blocks = nn.ModuleList(DiTBlock(W, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.layers))
@@ -370,6 +398,7 @@ class SpecialistModel(nn.Module):
         device = cond.proprio.device
         drop = drop or {}
         no = torch.zeros(B, dtype=torch.bool, device=device)
+        prefix = None  # in-context latents (tokens, mask)
 
         if self.cfg.use_proprio:
             p = self.proprio_mlp(cond.proprio)
@@ -391,8 +420,19 @@ class SpecialistModel(nn.Module):
                 )
             lat_mask = cond.latents_mask if cond.latents_mask is not None else torch.ones(
                 cond.latents.shape[:2], dtype=torch.bool, device=device)
-            parts.append(self.latent_proj(cond.latents))
-            masks.append(lat_mask & ~drop.get("latents", no)[:, None])
+            lat_mask = lat_mask & ~drop.get("latents", no)[:, None]
+            lat = self.latent_proj(cond.latents)
+            how = self.cfg.latent_conditioning
+            if how == "cross_attention":
+                parts.append(lat)
+                masks.append(lat_mask)
+            elif how == "film":  # masked mean; a row without latents (dropped) takes the learned null
+                m = lat_mask[..., None].to(lat.dtype)
+                n = m.sum(1)
+                pooled = torch.where(n > 0, (lat * m).sum(1) / n.clamp(min=1), self.null_latent.to(lat.dtype))
+                cond_vec = cond_vec + self.latent_film(pooled)
+            else:  # in_context: keys/values of every block's self-attention
+                prefix = (lat, lat_mask)
         context = torch.cat(parts, dim=1)
         context_mask = torch.cat(masks, dim=1)
 
@@ -412,12 +452,18 @@ class SpecialistModel(nn.Module):
                     gen_mask = torch.ones(B, k, dtype=torch.bool, device=device)
                 gen_mask = gen_mask & ~drop.get("generalist_actions", no)[:, None]
                 gen_actions = cond.generalist_actions * gen_mask[..., None]
+        if self.cfg.use_latents and self.cfg.latent_conditioning == "in_context" and prefix is None:
+            # no latents given: one always-masked token keeps the prefix's shape defined
+            prefix = (torch.zeros(B, 1, W, device=device, dtype=cond_vec.dtype),
+                      torch.zeros(B, 1, dtype=torch.bool, device=device))
         return EncodedCondition(
             cond_vec=cond_vec,
             context_mask=context_mask,
             context_kv=[b.cross_attn.context_kv(context) for b in self.blocks],
             gen_actions=gen_actions,
             gen_mask=gen_mask,
+            prefix_kv=None if prefix is None else [b.self_attn.prefix_kv(prefix[0]) for b in self.blocks],
+            prefix_mask=None if prefix is None else prefix[1],
         )
 
     # --- denoiser ----------------------------------------------------------------------------
@@ -428,8 +474,9 @@ class SpecialistModel(nn.Module):
             x = torch.cat([x, enc.gen_actions.to(x.dtype), enc.gen_mask[..., None].to(x.dtype)], dim=-1)
         x = self.action_in(x)
         c = self.time_mlp(timestep_embedding(timesteps, self.cfg.width).to(x.dtype)) + enc.cond_vec
-        for block, kv in zip(self.blocks, enc.context_kv):
-            x = block(x, c, kv, enc.context_mask)
+        prefixes = enc.prefix_kv or [None] * len(self.blocks)
+        for block, kv, prefix in zip(self.blocks, enc.context_kv, prefixes):
+            x = block(x, c, kv, enc.context_mask, prefix, enc.prefix_mask)
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
         return self.action_out(modulate(self.final_norm(x), shift, scale))
 
