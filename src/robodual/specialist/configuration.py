@@ -226,22 +226,13 @@ class SpecialistConfig:
         num_train_timesteps: diffusion steps T in training. Paper: 100 (appendix A, section 3.3).
         num_inference_steps: denoising steps at inference. Paper: 5 (appendix A).
         timestep_spacing: how the inference steps are picked among the training steps, one of
-            TIMESTEP_SPACINGS, passed to schedulers that take it. Not in the paper: "linspace",
-            i.e. [99, 74, 50, 25, 0] for 5 of 100 steps: the first step starts at the last
-            training step, where the input is (almost) pure noise as sampling's is, and the last
-            one ends at t = 0. diffusers' DDIM default "leading" gives [80, 60, 40, 20, 0], whose
-            first step labels pure noise t = 80 although a training input at t = 80 still
-            carries sqrt(abar) ~ 0.29 of signal, and never uses t = 99; "trailing" gives [99, 79,
-            59, 39, 19]. Measured on the quickstart tasks (README, "Guidance and train-deploy
-            parity"; the same checkpoints, 80 unseen episodes each): linspace is never worse than
-            trailing and, at the paper's guidance 3, better (dual 82.5% against 63.8%, exact
-            McNemar p = 0.0015); leading helps guidance 3 too but costs the dual policy at
-            guidance 1. DDIM steps from t to t - T // steps whatever the spacing (diffusers' rule,
-            which the fast paths reproduce bit for bit), so with linspace the sample after t = 99
-            has t = 79's noise level and is labelled 74 by the next step. A config saved without
-            this field (`from_dict`) loads with the scheduler's own default, "leading" for DDIM,
-            which its checkpoint was trained and evaluated with; one saved with "trailing" (the
-            default before "linspace") keeps it.
+            TIMESTEP_SPACINGS. Not in the paper: "linspace", [99, 74, 50, 25, 0] for 5 of 100
+            steps (the first starts where the input is pure noise, the last ends at t = 0);
+            "trailing" gives [99, 79, 59, 39, 19], "leading" (diffusers' DDIM default) [80, 60,
+            40, 20, 0]. Each DDIM update lands on the next listed timestep
+            (`schedulers.DDIMScheduler`). A config saved without this field loads with the
+            scheduler's own default ("leading" for DDIM), which it was trained and evaluated with.
+            Measurements: docs/specialist.md, docs/experiments.md.
         beta_schedule: noise schedule, one of BETA_SCHEDULES. Not stated in the paper:
             "squaredcos_cap_v2" (as Diffusion Policy).
         prediction_type: what the denoiser predicts: "sample" (the paper's choice, appendix A),
@@ -271,18 +262,12 @@ class SpecialistConfig:
             than the shifted window.
         guidance_scale: classifier-free guidance scale w_g (1 disables guidance). Paper: 3
             (appendix A).
-        guidance_interval: (low, high): the denoising steps guidance applies to, by noise level,
-            as t / (num_train_timesteps - 1) of the step's timestep t (1 = pure noise, 0 = the
-            clean sample); the other steps use the conditional branch alone. Guidance over a
-            limited interval of noise levels is Kynkaanniemi et al. (2024); here a step with
-            t/(T-1) in [low, high] is guided. Default (0.8, 1.0): at the paper's 5 steps, the
-            first (noisiest) step only, with every spacing (linspace's [99, 74, 50, 25, 0],
-            trailing's [99, 79, ..], leading's [80, 60, ..]). Sample prediction's last step at
-            t = 0 returns its guided clean-sample estimate unchanged, so guiding it puts the whole
-            extrapolation on the executed chunk; guiding the first step only keeps scale 1's
-            success where every step loses it (README, "Guidance on some denoising steps only").
-            The paper guides every step: (0.0, 1.0), the `paper()` preset's. Configs saved without
-            this field were sampled that way and load as (0.0, 1.0).
+        guidance_interval: (low, high): the denoising steps guidance applies to, by noise level
+            t / (num_train_timesteps - 1) of the step's timestep (1 = pure noise, 0 = clean);
+            the other steps take the conditional branch alone (guidance over a limited interval,
+            Kynkaanniemi et al. 2024). Default (0.8, 1.0): the first of 5 steps, with every
+            spacing. The paper guides every step, (0.0, 1.0): the `paper()` preset's, and what a
+            config saved without this field loads as. Measurements: docs/specialist.md.
         guided_conditions: the conditions replaced by their null in the unconditional branch,
             entries of GUIDABLE. Paper: generalist latents and proprio (appendix A).
         aggregation_m: temporal aggregation weights w_i = exp(-m i), w_0 for the oldest
