@@ -544,6 +544,8 @@ def test_a_nearly_constant_dimension_does_not_blow_deviations_up():
     again = NormStats.from_dict(json.loads(json.dumps(ns.to_dict())))
     assert again.eps == ns.eps == 1e-4 and np.array_equal(again.normalize(x), y)
     legacy = ns.to_dict()
-    del legacy["eps"]  # as checkpoints wrote it before the floor was recorded
-    old = NormStats.from_dict(legacy)
+    del legacy["eps"]  # as checkpoints wrote it before the floor was recorded (format version 1)
+    from robodual.policies.pretrained import migrate
+
+    old = NormStats.from_dict(migrate("stats", {"observation.state": legacy})["observation.state"])
     assert old.eps == 1e-8 and old.normalize(x)[1] == pytest.approx(99.0)

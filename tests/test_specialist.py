@@ -17,6 +17,13 @@ from robodual.specialist.modeling import SpecialistModel
 from robodual.specialist.schedulers import DDIMScheduler as NextStepDDIM
 
 
+def saved(d: dict) -> SpecialistConfig:
+    """A specialist config dict as a saved policy's, loaded (migrated to the current format)."""
+    from robodual.policies.pretrained import migrate
+
+    return SpecialistConfig.from_dict(migrate("policy", {"policy_type": "specialist", "specialist": d})["specialist"])
+
+
 def tiny_cfg(**kw) -> SpecialistConfig:
     sensors = [SensorConfig(name="observation.images.cam", image_size=16, patch_size=8, layers=1, heads=2, width=32)]
     base = dict(action_dim=3, proprio_dim=2, chunk_size=6, layers=2, heads=2, width=32, latent_dim=12, sensors=sensors)
@@ -209,7 +216,7 @@ def test_guidance_interval_is_validated_and_saved():
     assert d["guidance_interval"] == [0.9, 1.0]
     assert SpecialistConfig.from_dict(d).guidance_interval == (0.9, 1.0)
     del d["guidance_interval"]  # a config saved before the field: every step, as it was sampled
-    assert SpecialistConfig.from_dict(d).guidance_interval == (0.0, 1.0)
+    assert saved(d).guidance_interval == (0.0, 1.0)
     assert paper().guidance_interval == (0.0, 1.0)
 
 
@@ -365,7 +372,7 @@ def test_old_config_without_scheduler_type_loads_as_ddim():
     d = cpu(["observation.images.a"]).to_dict()
     assert d["noise_scheduler_type"] == "DDIM"
     del d["noise_scheduler_type"], d["timestep_spacing"]  # a checkpoint saved before the fields existed
-    cfg = SpecialistConfig.from_dict(d)
+    cfg = saved(d)
     assert cfg.noise_scheduler_type == "DDIM" and cfg == cpu(["observation.images.a"], timestep_spacing="leading")
     sched = make_scheduler(cfg)
     # exactly the scheduler built before the seam existed (timestep spacing included)
@@ -527,7 +534,7 @@ def test_old_config_dict_keeps_its_drop_probs_and_gets_the_uncond_defaults():
     for k in ("uncond_prob", "uncond_stale_prob", "timestep_spacing"):
         del d[k]  # saved before those fields existed, with the old independent 0.1 drops
     d.update(proprio_drop_prob=0.1, latents_drop_prob=0.1)
-    cfg = SpecialistConfig.from_dict(d)
+    cfg = saved(d)
     assert (cfg.proprio_drop_prob, cfg.latents_drop_prob, cfg.generalist_actions_drop_prob) == (0.1, 0.1, 0.1)
     assert (cfg.uncond_prob, cfg.uncond_stale_prob) == (0.1, 0.5)
     assert SpecialistConfig.from_dict(cfg.to_dict()) == cfg
@@ -559,14 +566,16 @@ def test_new_configs_sample_from_the_last_training_step_down_to_zero():
 def test_old_config_without_timestep_spacing_samples_as_before():
     d = tiny_cfg().to_dict()
     del d["timestep_spacing"]
-    cfg = SpecialistConfig.from_dict(d)
+    cfg = saved(d)
     assert cfg.timestep_spacing == "leading" and _timesteps(cfg) == [80, 60, 40, 20, 0]
     assert cfg == tiny_cfg(timestep_spacing="leading")
     # other schedulers keep their own former default (DPM-Solver's is "linspace")
     d["noise_scheduler_type"] = "DPMSolverMultistep"
-    assert SpecialistConfig.from_dict(d).timestep_spacing == "linspace"
+    assert saved(d).timestep_spacing == "linspace"
     d["noise_scheduler_type"] = "DDPM"
-    assert SpecialistConfig.from_dict(d).timestep_spacing == "leading"
+    assert saved(d).timestep_spacing == "leading"
+    # a current-format file is read as written: no migration touches it
+    assert saved({**tiny_cfg().to_dict()}).timestep_spacing == "linspace"
 
 
 @pytest.mark.parametrize("generalist", [False, True])

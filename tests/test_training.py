@@ -209,7 +209,8 @@ def test_text_pooling_defaults_to_the_sentence_embedding_and_a_run_resumes_as_it
     run = tmp_path / "old"  # a run whose train_config.json was written before the field: token states then
     ts.train_specialist(cfg(dataset, run, steps=2, text_pooling="tokens"), progress=False)
     saved = json.loads((run / "train_config.json").read_text())
-    del saved["text_pooling"]
+    assert saved["format_version"] == 2
+    del saved["text_pooling"], saved["format_version"]  # format version 1
     (run / "train_config.json").write_text(json.dumps(saved))
     ts.train_specialist(cfg(dataset, run, steps=4), resume=True, progress=False)
     assert from_pretrained(run).config.text_pooling == "tokens"

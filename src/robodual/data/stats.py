@@ -227,8 +227,6 @@ def _as_array(v) -> np.ndarray:
 
 #: The min-max range floor of new statistics (see NormStats).
 RANGE_FLOOR = 1e-4
-#: The floor of statistics saved before it was recorded.
-LEGACY_RANGE_FLOOR = 1e-8
 
 
 @dataclass(eq=False)
@@ -304,7 +302,7 @@ class NormStats:
             np.asarray(d["min"], dtype=np.float64),
             np.asarray(d["max"], dtype=np.float64),
             mode=d.get("mode", "min_max"),
-            eps=float(d.get("eps", LEGACY_RANGE_FLOOR)),
+            eps=float(d["eps"]),  # a file saved before it was recorded: policies.pretrained.migrate
         )
 
     @property

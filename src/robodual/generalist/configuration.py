@@ -70,10 +70,8 @@ class GeneralistConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "GeneralistConfig":
-        """The backend's config from a dict (a saved `config.json`'s "generalist" entry).
-
-        Checkpoints written before the split store every backend's fields in one flat dict; the
-        fields of the other backends are dropped. Any other unknown field is an error."""
+        """The backend's config from a dict (a saved `config.json`'s "generalist" entry, brought to
+        the current format by `policies.pretrained.migrate`). An unknown field is an error."""
         d = dict(d)
         backend = d.pop("backend", cls.backend or "tiny")
         if backend not in CONFIG_CLASSES:
@@ -82,11 +80,10 @@ class GeneralistConfig:
         if cls is not GeneralistConfig and cls is not target:
             raise ValueError(f"generalist config: {cls.__name__} cannot load backend {backend!r}")
         known = {f.name for f in fields(target)}
-        others = {f.name for c in CONFIG_CLASSES.values() for f in fields(c)} - known
-        unknown = sorted(set(d) - known - others)
+        unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"generalist config: unknown fields {unknown} for backend {backend!r}")
-        return target(**{k: v for k, v in d.items() if k in known})
+        return target(**d)
 
 
 @dataclass

@@ -14,9 +14,11 @@ subclass `PreTrainedPolicy` and implement three small hooks.
 
 from __future__ import annotations
 
+import copy
 import json
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import torch
 
@@ -55,8 +57,117 @@ def resolve_policy_dir(path: str | Path) -> Path:
     )
 
 
+# --- migrations of saved formats ---------------------------------------------------------------
+#: The saved formats and their current version. A file without "format_version" is version 1
+#: (everything written before versions were recorded).
+FORMAT_VERSIONS = {"policy": 2, "train_config": 2, "stats": 2}
+
+
+@dataclass(frozen=True)
+class Migration:
+    """One change of a saved format: files of `kind` older than `version` (the version that
+    introduced the change) are brought up to it by `apply(raw, owner)` (owner: the class that
+    reads it, e.g. "SpecialistTrainConfig")."""
+
+    kind: str
+    version: int
+    what: str
+    apply: Callable[[dict, str | None], None]
+
+
+def _specialist_dicts(raw: dict) -> list[dict]:
+    spec = raw.get("specialist")
+    return [spec] if isinstance(spec, dict) else []
+
+
+def _spacing_of_old_configs(raw: dict, owner: str | None) -> None:
+    from ..specialist.configuration import legacy_timestep_spacing
+
+    for spec in _specialist_dicts(raw):
+        if "timestep_spacing" not in spec:
+            spec["timestep_spacing"] = legacy_timestep_spacing(spec.get("noise_scheduler_type", "DDIM"))
+
+
+def _interval_of_old_configs(raw: dict, owner: str | None) -> None:
+    from ..specialist.configuration import LEGACY_GUIDANCE_INTERVAL
+
+    for spec in _specialist_dicts(raw):
+        spec.setdefault("guidance_interval", list(LEGACY_GUIDANCE_INTERVAL))
+
+
+def _generalist_backend_fields(raw: dict, owner: str | None) -> None:
+    from ..generalist.configuration import CONFIG_CLASSES
+
+    g = raw.get("generalist")
+    if raw.get("policy_type") != "generalist" or not isinstance(g, dict):
+        return
+    target = CONFIG_CLASSES.get(g.get("backend") or raw.get("backend") or "tiny")
+    if target is None:
+        return  # an unknown backend: from_dict names it
+    known = {f.name for f in fields(target)}
+    others = {f.name for c in CONFIG_CLASSES.values() for f in fields(c)} - known
+    for name in others & set(g):
+        del g[name]
+
+
+def _text_pooling_of_old_runs(raw: dict, owner: str | None) -> None:
+    if owner == "SpecialistTrainConfig":
+        raw.setdefault("text_pooling", "tokens")
+
+
+#: Keys that train_config.json files written before the two trainers were split may hold for
+#: the other trainer.
+_OTHER_TRAINER_KEYS = {"SpecialistTrainConfig": ("backend", "model_path", "lora_rank", "chunk_size"),
+                       "GeneralistTrainConfig": ("preset", "generalist", "cache", "latency_max")}
+
+
+def _other_trainers_keys(raw: dict, owner: str | None) -> None:
+    for key in _OTHER_TRAINER_KEYS.get(owner or "", ()):
+        raw.pop(key, None)
+
+
+def _stats_range_floor(raw: dict, owner: str | None) -> None:
+    for entry in raw.values():
+        if isinstance(entry, dict):
+            entry.setdefault("eps", 1e-8)
+
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration("policy", 2, "a specialist config saved before timestep_spacing existed was sampled with its "
+              "scheduler's own default spacing (DDIM: leading)", _spacing_of_old_configs),
+    Migration("policy", 2, "a specialist config saved before guidance_interval existed guided every "
+              "denoising step", _interval_of_old_configs),
+    Migration("policy", 2, "a generalist config saved before the backends were split holds every backend's "
+              "fields; the other backends' are dropped", _generalist_backend_fields),
+    Migration("train_config", 2, "a specialist run saved before text_pooling existed trained on the text "
+              "encoder's token states", _text_pooling_of_old_runs),
+    Migration("train_config", 2, "a run saved before the trainers were split may hold the other trainer's "
+              "keys; they are dropped", _other_trainers_keys),
+    Migration("stats", 2, "statistics saved before the range floor was recorded used 1e-8", _stats_range_floor),
+)
+
+
+def migrate(kind: str, raw: dict, owner: str | None = None) -> dict:
+    """`raw` (a parsed saved file of `kind`) brought to the current format: every migration of
+    `kind` newer than its recorded "format_version" applied in order; returns a new dict."""
+    if kind not in FORMAT_VERSIONS:
+        raise ValueError(f"migrate: unknown format {kind!r}; known: {sorted(FORMAT_VERSIONS)}")
+    out = copy.deepcopy(raw)
+    version = out.pop("format_version", 1)
+    if not isinstance(version, int) or version < 1:
+        raise ValueError(f"{kind}: format_version must be an integer >= 1, got {version!r}")
+    if version > FORMAT_VERSIONS[kind]:
+        raise ValueError(f"{kind}: format_version {version} is newer than this robodual reads "
+                         f"({FORMAT_VERSIONS[kind]}); upgrade robodual")
+    for m in MIGRATIONS:
+        if m.kind == kind and m.version > version:
+            m.apply(out, owner)
+    return out
+
+
 def read_policy_config(path: str | Path) -> dict[str, Any]:
-    """The raw config.json of a policy (directory or run), checked to be a robodual policy's."""
+    """The config.json of a policy (directory or run), checked to be a robodual policy's and
+    migrated to the current format."""
     d = resolve_policy_dir(path)
     try:
         cfg = json.loads((d / CONFIG_NAME).read_text())
@@ -64,12 +175,12 @@ def read_policy_config(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"corrupt policy config {d / CONFIG_NAME}: {e}") from None
     if not isinstance(cfg, dict) or "policy_type" not in cfg:
         raise ValueError(f"{d / CONFIG_NAME} is not a robodual policy config (no 'policy_type')")
-    return cfg
+    return migrate("policy", cfg)
 
 
 def read_stats(d: Path) -> dict[str, NormStats]:
     try:
-        raw = json.loads((Path(d) / STATS_NAME).read_text())
+        raw = migrate("stats", json.loads((Path(d) / STATS_NAME).read_text()))
         return {k: NormStats.from_dict(v) for k, v in raw.items()}
     except FileNotFoundError:
         raise ValueError(f"checkpoint {d} has no {STATS_NAME}") from None
@@ -109,9 +220,11 @@ class PreTrainedPolicy:
         path = Path(path)
         with atomic_directory(path) as tmp:
             entries = self._save_weights(tmp, state_dict) or {}
-            cfg = {"policy_type": self.policy_type(), "robodual_version": __version__, **self.config_dict(), **entries}
+            cfg = {"policy_type": self.policy_type(), "robodual_version": __version__,
+                   "format_version": FORMAT_VERSIONS["policy"], **self.config_dict(), **entries}
             (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2))
-            (tmp / STATS_NAME).write_text(json.dumps({k: v.to_dict() for k, v in self.stats.items()}, indent=2))
+            stats = {k: v.to_dict() for k, v in self.stats.items()}
+            (tmp / STATS_NAME).write_text(json.dumps({"format_version": FORMAT_VERSIONS["stats"], **stats}, indent=2))
         return path
 
     @classmethod

@@ -100,7 +100,7 @@ class SpecialistPolicyConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "SpecialistPolicyConfig":
-        d = {k: v for k, v in d.items() if k not in ("policy_type", "robodual_version")}
+        d = {k: v for k, v in d.items() if k not in ("policy_type", "robodual_version", "format_version")}
         d["specialist"] = SpecialistConfig.from_dict(d["specialist"])
         return cls(**d)
 

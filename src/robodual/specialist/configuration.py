@@ -68,7 +68,7 @@ def scheduler_class(name: str) -> type:
     return cls
 
 
-def legacy_timestep_spacing(name: str) -> str:
+def legacy_timestep_spacing(name: str) -> str:  # used by policies.pretrained.migrate
     """The timestep spacing scheduler `name` used before `SpecialistConfig.timestep_spacing`
     existed: the class's own default ("leading" for DDIM and DDPM). "leading" for a name that
     is no usable scheduler (validation then names the bad `noise_scheduler_type`)."""
@@ -384,20 +384,15 @@ class SpecialistConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SpecialistConfig":
-        """The inverse of `to_dict`. Missing fields take their defaults (a config saved before
-        `noise_scheduler_type` existed loads as DDIM; one without `uncond_prob` gets the current
-        drop scheme), except `timestep_spacing`: a config saved without it loads with the
-        spacing its checkpoint was sampled with, the scheduler's own default ("leading" for
-        DDIM), not the current default "linspace", and `guidance_interval`: one saved without it
-        guided every step, (0.0, 1.0). Unknown fields are an error naming them."""
+        """The inverse of `to_dict`: missing fields take their defaults, unknown fields are an
+        error naming them. A config from a saved policy is first brought to the current format
+        by `policies.pretrained.migrate` (e.g. one saved before `timestep_spacing` existed gets
+        the spacing it was sampled with)."""
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"specialist config: unknown fields {sorted(unknown)}; known fields: {sorted(known)}")
         d = dict(d)
-        if "timestep_spacing" not in d:
-            d["timestep_spacing"] = legacy_timestep_spacing(d.get("noise_scheduler_type", "DDIM"))
-        d.setdefault("guidance_interval", LEGACY_GUIDANCE_INTERVAL)
         sensor_fields = {f.name for f in fields(SensorConfig)}
         sensors = []
         for s in d.pop("sensors", []):

@@ -151,7 +151,9 @@ class TrainConfig:
         return min(self.warmup_steps, max(1, self.steps // 10))
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2)
+        from ..policies.pretrained import FORMAT_VERSIONS
+
+        return json.dumps({"format_version": FORMAT_VERSIONS["train_config"], **asdict(self)}, indent=2)
 
     @classmethod
     def load(cls, path: Path) -> "TrainConfig":
@@ -161,12 +163,14 @@ class TrainConfig:
             raise ValueError(f"corrupt train config {path}: {e}") from None
         if not isinstance(d, dict):
             raise ValueError(f"corrupt train config {path}: not a JSON object")
+        from ..policies.pretrained import migrate
+
+        d = migrate("train_config", d, cls.__name__)
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known - set(LEGACY_KEYS.get(cls.__name__, ())))
+        unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"train config {path}: unknown fields {unknown} for {cls.__name__}")
-        missing = {k: v for k, v in UNSAVED_DEFAULTS.get(cls.__name__, {}).items() if k not in d}
-        return cls(**missing, **{k: v for k, v in d.items() if k in known})
+        return cls(**d)
 
 
 @dataclass
@@ -278,18 +282,3 @@ class GeneralistTrainConfig(TrainConfig):
                "an integer > 0", self.chunk_size)
         _check(self.lora_rank is None or (_is_int(self.lora_rank) and self.lora_rank >= 0), "lora_rank",
                "an integer >= 0", self.lora_rank)
-
-
-#: Fields whose default changed after train_config.json files were written without them, with the
-#: value such a run trained with: a resumed run goes on as it began (and an experiment step's hash,
-#: `experiment.plan.DEFAULT_CHANGES`, tells the old default from the new).
-UNSAVED_DEFAULTS = {
-    "SpecialistTrainConfig": {"text_pooling": "tokens"},
-}
-
-#: Fields that train_config.json files written before the split may hold for the other trainer
-#: (they were one flat class); they are ignored on load.
-LEGACY_KEYS = {
-    "SpecialistTrainConfig": ("backend", "model_path", "lora_rank", "chunk_size"),
-    "GeneralistTrainConfig": ("preset", "generalist", "cache", "latency_max"),
-}
