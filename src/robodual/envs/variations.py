@@ -17,7 +17,7 @@ unseen background, novel object) and the perturbation suites of SimplerEnv / LIB
 * ``object-appearance``: the task object's colours changed (each part's own colour: drawer case,
   drawer, handle...), the Meta-World analogue of the paper's novel object.
 * ``lighting``: each light's position, direction, diffuse intensity and colour, and the
-  headlight's intensity, jittered within :data:`LIGHTING_RANGES`.
+  headlight's intensity and colour, jittered within :data:`LIGHTING_RANGES`.
 * ``camera``: the policy cameras' poses perturbed by :data:`CAMERA_POS_M` in position and
   :data:`CAMERA_ROT_DEG` about each of the camera's axes.
 
@@ -74,7 +74,7 @@ _SUPPORT: dict[str, frozenset[str]] = {
 #: (env, variation) -> why the env does not support it.
 _WHY_NOT: dict[tuple[str, str], str] = {
     ("aloha", "position"): "its object poses keep gym-aloha's sampling ranges, which its IK expert is tuned to",
-    ("aloha", "object-appearance"): "its instructions name the objects' colours (the red cube, the blue socket)",
+    ("aloha", "object-appearance"): "its instructions name the objects' colours: the red cube, the blue socket",
     ("aloha", "camera"): "its cameras aim at a target body, so their orientation cannot be perturbed",
 }
 
@@ -86,8 +86,8 @@ POSITION_REACH_MARGIN_M = 0.05
 
 N_DISTRACTORS = 3
 DISTRACTOR_SHAPES = ("box", "cylinder", "sphere")
-DISTRACTOR_RADIUS_M = (0.015, 0.035)  # half side of a box, radius of a cylinder or sphere
-DISTRACTOR_HALF_HEIGHT_M = (0.015, 0.045)  # boxes and cylinders
+DISTRACTOR_RADIUS_M = (0.025, 0.05)  # half side of a box, radius of a cylinder or sphere
+DISTRACTOR_HALF_HEIGHT_M = (0.02, 0.06)  # boxes and cylinders
 DISTRACTOR_RGB = (0.1, 0.95)  # each channel uniform in this range
 DISTRACTOR_GAP_M = 0.02  # between two distractors, and between a distractor and a keep-out zone
 
@@ -114,9 +114,10 @@ OBJECT_MIN_RGB_DISTANCE = 0.35
 LIGHTING_RANGES: dict[str, Any] = {
     "pos_offset_m": 0.5,  # each axis uniform in +-this
     "dir_offset": 0.35,  # each component of the unit direction +- this, renormalized, kept pointing down
-    "diffuse_scale": (0.4, 1.6),  # intensity factor per light
-    "tint": (0.7, 1.3),  # colour: factor per RGB channel per light
-    "headlight_scale": (0.6, 1.4),  # headlight ambient and diffuse factor
+    "diffuse_scale": (0.3, 2.0),  # intensity factor per light
+    "tint": (0.6, 1.4),  # colour: factor per RGB channel per light
+    "headlight_scale": (0.5, 1.5),  # headlight ambient and diffuse factor ...
+    "headlight_tint": (0.6, 1.4),  # ... and its colour: factor per RGB channel
 }
 
 CAMERA_POS_M = 0.02  # each axis uniform in +-this
@@ -423,9 +424,10 @@ class SceneVariations:
             lights.append({"pos_offset_m": _round(off, 3), "dir": _round(d, 3), "diffuse_scale": round(float(scale), 3),
                            "tint": _round(tint, 3), "diffuse": _round(m.light_diffuse[i], 3)})
         h = rng.uniform(*r["headlight_scale"])
-        m.vis.headlight.ambient[:] = np.clip(self._headlight[0] * h, 0.0, 1.0)
-        m.vis.headlight.diffuse[:] = np.clip(self._headlight[1] * h, 0.0, 1.0)
-        return {"lights": lights, "headlight_scale": round(float(h), 3)}
+        h_tint = rng.uniform(*r["headlight_tint"], 3)
+        m.vis.headlight.ambient[:] = np.clip(self._headlight[0] * h * h_tint, 0.0, 1.0)
+        m.vis.headlight.diffuse[:] = np.clip(self._headlight[1] * h * h_tint, 0.0, 1.0)
+        return {"lights": lights, "headlight_scale": round(float(h), 3), "headlight_tint": _round(h_tint, 3)}
 
     def _camera(self, rng: np.random.Generator) -> dict:
         m = self.model
