@@ -259,3 +259,25 @@ def test_a_run_started_with_relative_paths_resumes_from_anywhere_and_records_whe
     saved = json.loads((tmp_path / "moved" / "train_config.json").read_text())
     assert saved["dataset"] == str(tmp_path / "data2") and saved["out"] == str(tmp_path / "moved")
     assert latest_checkpoint(tmp_path / "moved").name == "step-0000004"
+
+
+def test_color_jitter_is_deterministic_bounded_and_off_by_default(dataset, tmp_path):
+    from robodual.training.augment import color_jitter
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(6, 3, 8, 8, generator=g)
+    assert color_jitter(x, 0.0) is x  # off: the images themselves, nothing drawn
+    a = color_jitter(x, 1.0, torch.Generator().manual_seed(1))
+    b = color_jitter(x, 1.0, torch.Generator().manual_seed(1))
+    assert torch.equal(a, b) and a.min() >= 0 and a.max() <= 1 and (a - x).abs().max() > 0.01
+    gray = x.mean(1, keepdim=True).expand(-1, 3, -1, -1).contiguous()  # no chroma: saturation and hue keep it gray
+    out = color_jitter(gray, 1.0, torch.Generator().manual_seed(2))
+    assert (out.max(1).values - out.min(1).values).max() < 1e-4
+    # brightness alone at its bounds: one sample's mean moves by at most 20% at strength 1
+    small = color_jitter(torch.full((64, 3, 2, 2), 0.5), 1.0, torch.Generator().manual_seed(3))
+    assert small.mean(dim=(1, 2, 3)).sub(0.5).abs().max() <= 0.1 + 1e-6
+    assert cfg(dataset, tmp_path / "a").color_jitter == 0.0
+    with pytest.raises(ValueError, match="color_jitter must be a number in"):
+        cfg(dataset, tmp_path / "b", color_jitter=-1)
+    run = ts.train_specialist(cfg(dataset, tmp_path / "c", steps=2, color_jitter=0.5), progress=False)
+    assert from_pretrained(run).config.extra["augmentation"] == {"random_shift": 1, "color_jitter": 0.5}

@@ -50,6 +50,9 @@ class TrainConfig:
         keep_checkpoints: checkpoints kept (the oldest are removed).
         log_every: steps between log lines.
         random_shift: pixels of random-shift image augmentation (0: off); not in the paper.
+        color_jitter: strength of the per-sample brightness, contrast, saturation and hue jitter
+            (`augment.color_jitter`; 1: LeRobot's default ranges; 0: off, the default); not in
+            the paper. Saved with the checkpoint (its config's `extra.augmentation`).
         instruction_augmentation: draw each sample's instruction uniformly from its task's phrasings
             (the dataset's meta/robodual_phrasings.json; a dataset without it has one per task, and
             then, as with this off, every sample gets its task string); for the specialist's text
@@ -84,6 +87,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     log_every: int = 25
     random_shift: int = 4
+    color_jitter: float = 0.0
     instruction_augmentation: bool = True
     cameras: list[str] | None = None
     frame_store: str = "disk"
@@ -106,6 +110,8 @@ class TrainConfig:
         _check(self.weight_decay is None or (_is_num(self.weight_decay) and self.weight_decay >= 0),
                "weight_decay", "a finite number >= 0", self.weight_decay)
         _check(_is_num(self.grad_clip) and self.grad_clip > 0, "grad_clip", "a finite number > 0", self.grad_clip)
+        _check(_is_num(self.color_jitter) and 0 <= self.color_jitter <= 2, "color_jitter", "a number in [0, 2]",
+               self.color_jitter)
         _check(_is_num(self.ema_decay) and 0 <= self.ema_decay < 1, "ema_decay", "a number in [0, 1)", self.ema_decay)
         _check(_is_num(self.ema_power) and self.ema_power > 0, "ema_power", "a finite number > 0", self.ema_power)
         _check(isinstance(self.instruction_augmentation, bool), "instruction_augmentation", "true or false",
@@ -145,6 +151,11 @@ class TrainConfig:
                 value = str(Path(value).expanduser().resolve())
             setattr(out, name, value)
         return out
+
+    @property
+    def augmentation(self) -> dict:
+        """The image augmentation a checkpoint records it was trained with."""
+        return {"random_shift": self.random_shift, "color_jitter": self.color_jitter}
 
     @property
     def effective_warmup(self) -> int:

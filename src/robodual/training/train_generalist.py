@@ -19,7 +19,7 @@ from ..data.sampler import ChunkSampler
 from ..generalist.base import build_generalist
 from ..generalist.configuration import CONFIG_CLASSES, GeneralistConfig
 from ..policies.generalist_policy import GeneralistPolicy
-from .augment import random_shift
+from .augment import augment_images
 from .config import GeneralistTrainConfig
 from .distributed import rank_and_world
 from .inputs import ACTION_KEY, STATE_KEY, dataset_image_keys, dataset_stats, training_columns
@@ -34,7 +34,7 @@ def build_generalist_config(tc: GeneralistTrainConfig, ds: LeRobotDataset) -> tu
         raise ValueError(f"dataset {ds.root} has no image features; the generalist needs at least one camera")
     data_size = int(ds.features[image_keys[0]]["shape"][0])
     cfg = generalist_config(tc, image_keys, action_dim=int(ds.features[ACTION_KEY]["shape"][0]), data_size=data_size)
-    return cfg, {"dataset": str(ds.root), "image_size": data_size}
+    return cfg, {"dataset": str(ds.root), "image_size": data_size, "augmentation": tc.augmentation}
 
 
 def generalist_config(tc: GeneralistTrainConfig, image_keys: list[str], *, action_dim: int,
@@ -95,7 +95,8 @@ def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.devi
     if tc.image_size is not None and tc.image_size != getattr(gcfg, "image_size", tc.image_size):
         raise ValueError(f"init_from: image_size {tc.image_size} differs from the generalist's {gcfg.image_size}"
                          " (the dataset's images are resized to it; leave image_size unset)")
-    base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from))
+    base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from),
+                      augmentation=tc.augmentation)
     if camera_map:
         base.extra["camera_map"] = camera_map
     base.generalist.train()
@@ -143,7 +144,7 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
         if aug_size is None:
             images = {k: torch.as_tensor(b[k], device=device) for k in image_keys}
         else:
-            images = {k: random_shift(images_to_tensor(b[k], aug_size, device), tc.random_shift, gen)
+            images = {k: augment_images(images_to_tensor(b[k], aug_size, device), tc, gen)
                       for k in image_keys}
         return {
             "images": images,

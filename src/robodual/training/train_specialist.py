@@ -15,7 +15,7 @@ from ..data.sampler import ChunkSampler
 from ..policies.conditioning import latency_pairs, latency_pairs_generalist_first
 from ..policies.specialist_policy import GENERALIST_ACTION_STATS, SpecialistPolicy, SpecialistPolicyConfig
 from ..specialist.configuration import preset
-from .augment import perturb_generalist_actions, random_shift
+from .augment import augment_images, perturb_generalist_actions
 from .config import SpecialistTrainConfig
 from .distributed import rank_and_world
 from .generalist_source import GeneralistSource
@@ -33,7 +33,7 @@ def build_policy_config(tc: SpecialistTrainConfig, ds: LeRobotDataset, text_dim:
     spec = specialist_config(tc, image_keys, action_dim=int(ds.features[ACTION_KEY]["shape"][0]),
                              proprio_dim=int(ds.features[STATE_KEY]["shape"][0]), text_dim=text_dim,
                              data_size=data_size)
-    extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": data_size}
+    extra = {"dataset": str(ds.root), "preset": tc.preset, "image_size": data_size, "augmentation": tc.augmentation}
     return SpecialistPolicyConfig(specialist=spec, text_pooling=tc.text_pooling, extra=extra)
 
 
@@ -139,7 +139,7 @@ def build_task(tc: SpecialistTrainConfig, device: torch.device) -> TrainTask:
             "state": torch.as_tensor(b["state"], device=device),
             "actions": torch.as_tensor(b["actions"], device=device),
             "action_mask": torch.as_tensor(b["action_mask"], device=device),
-            "images": {s.name: random_shift(images_to_tensor(b[s.name], s.image_size, device), tc.random_shift, gen)
+            "images": {s.name: augment_images(images_to_tensor(b[s.name], s.image_size, device), tc, gen)
                        for s in sensors},
             **cond,
         }
