@@ -194,7 +194,7 @@ def test_train_saves_a_policy_that_acts_open_loop_or_replanning(dataset, tmp_pat
 def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, monkeypatch):
     tg.train_generalist(cfg(dataset, tmp_path / "full"), progress=False)
     calls = {"n": 0}
-    real = tg.random_shift
+    real = tg.augment_images
 
     def dying_shift(*a, **k):
         calls["n"] += 1
@@ -202,10 +202,10 @@ def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, 
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(tg, "random_shift", dying_shift)
+    monkeypatch.setattr(tg, "augment_images", dying_shift)
     with pytest.raises(KeyboardInterrupt):
         tg.train_generalist(cfg(dataset, tmp_path / "cut"), progress=False)
-    monkeypatch.setattr(tg, "random_shift", real)
+    monkeypatch.setattr(tg, "augment_images", real)
     assert latest_checkpoint(tmp_path / "cut").name == "step-0000004"
     with pytest.raises(FileExistsError, match="--resume"):
         tg.train_generalist(cfg(dataset, tmp_path / "cut"), progress=False)

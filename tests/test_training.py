@@ -50,7 +50,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, 
     ts.train_specialist(cfg(dataset, tmp_path / "full"), progress=False)
 
     calls = {"n": 0}
-    real = ts.random_shift
+    real = ts.augment_images
 
     def dying_shift(*a, **k):
         calls["n"] += 1
@@ -58,10 +58,10 @@ def test_resume_after_interruption_matches_uninterrupted_run(dataset, tmp_path, 
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(ts, "random_shift", dying_shift)
+    monkeypatch.setattr(ts, "augment_images", dying_shift)
     with pytest.raises(KeyboardInterrupt):
         ts.train_specialist(cfg(dataset, tmp_path / "cut"), progress=False)
-    monkeypatch.setattr(ts, "random_shift", real)
+    monkeypatch.setattr(ts, "augment_images", real)
     assert latest_checkpoint(tmp_path / "cut").name == "step-0000004"
     with pytest.raises(FileExistsError, match="--resume"):
         ts.train_specialist(cfg(dataset, tmp_path / "cut"), progress=False)
