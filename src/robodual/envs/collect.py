@@ -188,7 +188,6 @@ def collect(
         resume=resume, **(writer_kwargs or {}),
     )
     t0 = time.perf_counter()
-    steps_total = 0
     summary_tasks: dict[str, dict] = {}
     bar = None
     try:
@@ -220,58 +219,71 @@ def collect(
         missing = {t: max(0, int(episodes) - len(meta["per_task"][t]["seeds"])) for t in tasks}
         bar = tqdm(total=sum(missing.values()), desc="collect", unit="ep",
                    disable=not progress, dynamic_ncols=True)
-        done_all = attempts_all = 0
+        counts = {"done": 0, "attempts": 0, "steps": 0}
         for task in tasks:
-            entry = meta["per_task"][task]
             need = missing[task]
-            stat = {"new_episodes": 0, "attempts": 0, "failed": 0, "new_lengths": []}
-            summary_tasks[task] = stat
+            summary_tasks[task] = {"new_episodes": 0, "attempts": 0, "failed": 0, "new_lengths": []}
             if need == 0:
                 continue
             cap = int(max_attempts) if max_attempts is not None else 2 * need + 10
-            task_env = make_env(env, task, seed=int(entry["next_seed"]), cameras=cameras,
+            task_env = make_env(env, task, seed=int(meta["per_task"][task]["next_seed"]), cameras=cameras,
                                 image_size=image_size, **env_kwargs)
-            meta["instructions"][task] = task_env.instruction
-            _register_phrasings(writer, env, task, task_env.instruction)
             try:
-                while stat["new_episodes"] < need and stat["attempts"] < cap:
-                    seed = int(entry["next_seed"])
-                    ok, frames = rollout_expert(task_env, seed)
-                    length = int(frames[ACTION_KEY].shape[0])
-                    steps_total += length
-                    stat["attempts"] += 1
-                    attempts_all += 1
-                    if ok:
-                        meta["pending"] = {"task": task, "seed": seed,
-                                           "episode_index": writer.num_episodes}
-                        writer.write_extra(COLLECTION_META, meta)
-                        idx = writer.add_episode(frames, task=task_env.instruction)
-                        entry["seeds"].append(seed)
-                        entry["episode_indices"].append(int(idx))
-                        entry["lengths"].append(length)
-                        meta["pending"] = None
-                        stat["new_episodes"] += 1
-                        stat["new_lengths"].append(length)
-                        done_all += 1
-                        bar.update(1)
-                    else:
-                        entry["failed_seeds"].append(seed)
-                        stat["failed"] += 1
-                    entry["next_seed"] = seed + 1
-                    _note_seed(meta, seed)
-                    writer.write_extra(COLLECTION_META, meta)
-                    bar.set_postfix(task=task, success=f"{done_all}/{attempts_all}")
+                _collect_task(writer, meta, env, task, task_env, need, cap, summary_tasks[task], counts, bar)
             finally:
                 task_env.close()
-            if stat["new_episodes"] < need:
-                bar.write(f"warning: {task}: only {stat['new_episodes']}/{need} successful episodes "
-                          f"in {stat['attempts']} attempts (cap {cap})")
+        steps_total = counts["steps"]
     finally:
         if bar is not None:
             bar.close()
         writer.close()
 
-    elapsed = time.perf_counter() - t0
+    return _summary(out, env, tasks, cameras, image_size, fps, writer, meta, summary_tasks, episodes,
+                    time.perf_counter() - t0, steps_total)
+
+
+def _collect_task(writer, meta: dict, env: str, task: str, task_env: RobotEnv, need: int, cap: int, stat: dict,
+                  counts: dict, bar) -> None:
+    """Roll out the expert on `task` from its next seed until `need` episodes succeeded or `cap`
+    attempts were made; each success is committed (pending, then confirmed) and every seed is
+    recorded, so the bookkeeping matches the dataset at any interruption."""
+    entry = meta["per_task"][task]
+    meta["instructions"][task] = task_env.instruction
+    _register_phrasings(writer, env, task, task_env.instruction)
+    while stat["new_episodes"] < need and stat["attempts"] < cap:
+        seed = int(entry["next_seed"])
+        ok, frames = rollout_expert(task_env, seed)
+        length = int(frames[ACTION_KEY].shape[0])
+        counts["steps"] += length
+        stat["attempts"] += 1
+        counts["attempts"] += 1
+        if ok:
+            meta["pending"] = {"task": task, "seed": seed, "episode_index": writer.num_episodes}
+            writer.write_extra(COLLECTION_META, meta)
+            idx = writer.add_episode(frames, task=task_env.instruction)
+            entry["seeds"].append(seed)
+            entry["episode_indices"].append(int(idx))
+            entry["lengths"].append(length)
+            meta["pending"] = None
+            stat["new_episodes"] += 1
+            stat["new_lengths"].append(length)
+            counts["done"] += 1
+            bar.update(1)
+        else:
+            entry["failed_seeds"].append(seed)
+            stat["failed"] += 1
+        entry["next_seed"] = seed + 1
+        _note_seed(meta, seed)
+        writer.write_extra(COLLECTION_META, meta)
+        bar.set_postfix(task=task, success=f"{counts['done']}/{counts['attempts']}")
+    if stat["new_episodes"] < need:
+        bar.write(f"warning: {task}: only {stat['new_episodes']}/{need} successful episodes "
+                  f"in {stat['attempts']} attempts (cap {cap})")
+
+
+def _summary(out: Path, env: str, tasks: list[str], cameras: list[str], image_size: int, fps: int, writer,
+             meta: dict, summary_tasks: dict, episodes: int, elapsed: float, steps_total: int) -> dict:
+    """What `collect` returns: per-task counts, expert success rates, timing."""
     per_task = {}
     for task in tasks:
         entry, stat = meta["per_task"][task], summary_tasks.get(task, {})
