@@ -57,6 +57,7 @@ class PretrainPlan:
         eval_tasks: pretraining tasks the card evaluates the generalist alone on.
         eval_episodes: episodes per evaluated task, seeds from `eval_seed_start`.
         eval_max_steps: step limit of an evaluation episode.
+        eval_num_envs: environments the evaluation steps together (the same episodes at any number).
     """
 
     name: str = "tiny-mt50"
@@ -80,6 +81,7 @@ class PretrainPlan:
     eval_episodes: int = 10
     eval_seed_start: int = 100_000
     eval_max_steps: int = 300
+    eval_num_envs: int = 4  # how the evaluation runs (the same episodes at any number)
 
 
 def survey_experts(tasks: list[str], seeds: list[int], max_episode_steps: int = 500) -> dict:
@@ -247,7 +249,7 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
     seeds = f"{plan.eval_seed_start}-{plan.eval_seed_start + plan.eval_episodes - 1}"
     info = run_eval(EvalConfig(policy=str(policy_dir), tasks=",".join(tasks), out=str(out / "eval"),
                                episodes=plan.eval_episodes, seeds=seeds, max_steps=plan.eval_max_steps,
-                               threads=threads, videos=0))
+                               threads=threads, videos=0, num_envs=plan.eval_num_envs))
     times["eval_s"] = round(time.perf_counter() - t, 1)
     summary["eval"] = {"per_task_pc_success": {k: v["pc_success"] for k, v in info["per_task"].items()},
                        "per_task_successes": {k: [v["successes"], v["n_episodes"]] for k, v in info["per_task"].items()},
