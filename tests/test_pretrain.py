@@ -42,6 +42,10 @@ def test_the_recipe_ships_a_generalist_with_its_card_and_a_new_machine_resumes_i
     assert card["training"]["steps"] == 2 and card["machine"]["cpu"]
     text = (store / "tiny-test" / "README.md").read_text()
     assert "Held out" in text and "| reach | " in text and "robodual pretrain generalist" in text
+    # running the recipe again changes nothing of the finished training
+    before = (out / "generalist" / "train_summary.json").read_text()
+    run_pretrain(out, plan(), threads=1, stages=("survey", "collect", "train"))
+    assert (out / "generalist" / "train_summary.json").read_text() == before
     # a session about to end exports the resume state; a new machine continues from it
     state = export_resume_state(out, tmp_path / "resume")
     assert sorted(p.name for p in state.iterdir()) == ["expert_survey.json", "pretrain.json", "step-0000002",

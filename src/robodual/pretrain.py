@@ -235,8 +235,13 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
                                batch_size=plan.batch_size, lr=plan.lr, save_every=plan.save_every,
                                keep_checkpoints=1, camera_pool=True, threads=threads,
                                overrides=dict(plan.overrides))
-    policy_dir = train_generalist(tc, resume=(run / "train_config.json").is_file())
-    times["train_s"] = times.get("train_s", 0) + round(time.perf_counter() - t, 1)
+    final = run / "checkpoints" / f"step-{plan.steps:07d}" / "pretrained_model"
+    finished = run / "train_summary.json"
+    if final.is_dir() and finished.is_file() and json.loads(finished.read_text()).get("steps") == plan.steps:
+        policy_dir = final  # trained: resuming would overwrite its summary with an empty run's
+    else:
+        policy_dir = train_generalist(tc, resume=(run / "train_config.json").is_file())
+        times["train_s"] = times.get("train_s", 0) + round(time.perf_counter() - t, 1)
     summary["policy"] = str(policy_dir)
     save()
     if "evaluate" not in stages:
