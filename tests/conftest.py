@@ -18,3 +18,10 @@ def dual(tmp_path_factory):
 
     torch.manual_seed(0)
     return build_dual(tmp_path_factory.mktemp("dual"))
+
+
+@pytest.fixture(autouse=True)
+def _own_graph_cache(tmp_path_factory, monkeypatch):
+    """Each test exports its specialist graphs into a cache of its own (never the user's
+    ~/.cache, and never a file another test left)."""
+    monkeypatch.setenv("ROBODUAL_GRAPH_CACHE", str(tmp_path_factory.mktemp("graphs")))

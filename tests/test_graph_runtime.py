@@ -200,3 +200,25 @@ def test_the_graph_leaves_the_model_mode_alone_and_runs_under_inference_mode():
         ref, got = both(model, cond, 3.0)
     assert model.training
     assert (got - ref).abs().max() < TOL_GUIDED
+
+
+def test_an_exported_graph_is_reused_from_disk_for_the_same_weights(monkeypatch, tmp_path):
+    """A second model object with the same weights (a checkpoint loaded again) takes the graph
+    from the disk cache instead of exporting; other weights export anew; the cache can be off."""
+    monkeypatch.setenv("ROBODUAL_GRAPH_CACHE", str(tmp_path / "graphs"))
+    exports = []
+    real = graph_runtime.export_onnx
+    monkeypatch.setattr(graph_runtime, "export_onnx", lambda *a, **k: (exports.append(1), real(*a, **k))[1])
+    cond = make_cond(B=1, L=5)
+    ref, got = both(model_of(), cond, 1.0)
+    assert len(exports) == 1 and len(list((tmp_path / "graphs").glob("*.onnx"))) == 1
+    ref2, got2 = both(model_of(), cond, 1.0)  # a new object, the same weights
+    assert len(exports) == 1 and torch.equal(got2, got) and (got2 - ref2).abs().max() < TOL
+    other = model_of()
+    with torch.no_grad():
+        next(other.parameters()).add_(0.5)
+    both(other, cond, 1.0)
+    assert len(exports) == 2 and len(list((tmp_path / "graphs").glob("*.onnx"))) == 2
+    monkeypatch.setenv("ROBODUAL_GRAPH_CACHE", "off")
+    both(model_of(), cond, 1.0)
+    assert len(exports) == 3 and len(list((tmp_path / "graphs").glob("*.onnx"))) == 2

@@ -16,7 +16,11 @@ input signature on the model object:
 * every session remembers the weights it was exported from (each parameter's and buffer's
   identity and in-place version counter): after an optimiser step or `load_state_dict` the next
   call exports again, so a graph never runs stale weights;
-* models in training mode (dropout active) and anything `graph_refusal` names run the fast path.
+* models in training mode (dropout active) and anything `graph_refusal` names run the fast path;
+* the exported file is kept on disk (`graph_cache_dir()`, at most `MAX_CACHED_GRAPHS` files),
+  named by a hash of the weights' bytes, the signature and the torch and robodual versions, so
+  a process that loads the same checkpoint again (an evaluation, a restarted server) skips the
+  4-10 s export.
 
 The graph computes the same function as the module code up to float rounding (graph passes
 reorder sums): tests/test_graph_runtime.py bounds the difference at 1e-4 normalised units, the
@@ -26,8 +30,11 @@ step's rounding (on a randomized model; `robodual bench specialist` measured ~2e
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
+import shutil
 import tempfile
 import threading
 import warnings
@@ -46,6 +53,59 @@ from .guidance import denoising_loop, encode_branches, guided_steps, step_branch
 OPSET = 18
 #: Sessions kept per model (least recently used dropped first).
 MAX_SESSIONS = 8
+#: Exported graphs kept on disk (the least recently used removed first).
+MAX_CACHED_GRAPHS = 32
+
+
+def graph_cache_dir() -> Path | None:
+    """Where exported graphs are kept: $ROBODUAL_GRAPH_CACHE ("" or "off": nowhere), else
+    ~/.cache/robodual/graphs."""
+    env = os.environ.get("ROBODUAL_GRAPH_CACHE")
+    if env is not None:
+        return None if env.strip() in ("", "off") else Path(env)
+    return Path("~/.cache/robodual/graphs").expanduser()
+
+
+def graph_digest(model: nn.Module, key: tuple) -> str:
+    """A hash of everything an exported graph depends on: every parameter's and buffer's bytes
+    (with its name, dtype and shape), the signature `key` (less the thread count, which is the
+    session's, not the graph's) and the torch and robodual versions."""
+    from .. import __version__
+
+    h = hashlib.sha256(f"robodual-graph-v1 {torch.__version__} {__version__} {key[:-1]!r}".encode())
+    for name, t in (*model.named_parameters(), *model.named_buffers()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _cached_export(step: nn.Module, args: tuple, digest: str, directory: Path | None):
+    """The graph file for `digest`: the cached one, or exported now (and cached when it can be)."""
+    if directory is not None:
+        path = directory / f"{digest}.onnx"
+        if path.is_file():
+            os.utime(path)  # recently used
+            return path, None
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=directory))
+        except OSError:
+            directory = None  # not writable: export into a temporary directory only
+    if directory is None:
+        tmp = Path(tempfile.mkdtemp(prefix="robodual-graph-"))
+    try:
+        export_onnx(step, args, tmp / "control_step.onnx")
+        if directory is None:
+            return tmp / "control_step.onnx", tmp
+        os.replace(tmp / "control_step.onnx", directory / f"{digest}.onnx")
+    finally:
+        if directory is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    graphs = sorted(directory.glob("*.onnx"), key=lambda p: p.stat().st_mtime)
+    for old in graphs[:-MAX_CACHED_GRAPHS]:
+        old.unlink(missing_ok=True)
+    return directory / f"{digest}.onnx", None
 #: Smallest latent bucket; longer sequences pad to the next power of two.
 MIN_LATENT_BUCKET = 8
 
@@ -300,13 +360,15 @@ def sample_graph(model: nn.Module, scheduler, cond: SpecialistCondition, x: torc
             # (not .eval(): that would switch the caller's model; the exporter traces in eval mode
             # and restores the mode, and `graph_refusal` has ruled out active dropout)
             args = tuple(t.detach() for t in inputs)
-            with tempfile.TemporaryDirectory(prefix="robodual-graph-") as tmp:
-                path = Path(tmp) / "control_step.onnx"
-                export_onnx(step, args, path)
-                try:
-                    sess = (new_session(path, threads), step.input_names)
-                except Exception as e:  # onnxruntime's own errors are not ValueErrors
-                    raise ValueError(f"onnxruntime could not load the graph: {type(e).__name__}: {e}") from e
+            path, scratch = _cached_export(step, args, graph_digest(model, key), graph_cache_dir())
+            try:
+                sess = (new_session(path, threads), step.input_names)
+            except Exception as e:  # onnxruntime's own errors are not ValueErrors
+                path.unlink(missing_ok=True)  # a damaged cached file is exported again next time
+                raise ValueError(f"onnxruntime could not load the graph: {type(e).__name__}: {e}") from e
+            finally:
+                if scratch is not None:
+                    shutil.rmtree(scratch, ignore_errors=True)
             _log.info("specialist graph exported for inputs %s", [tuple(t.shape) for t in inputs])
             graphs.sessions[key] = sess
             while len(graphs.sessions) > MAX_SESSIONS:
