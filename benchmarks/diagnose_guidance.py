@@ -62,21 +62,19 @@ def main(argv: list[str] | None = None) -> dict:
     from robodual.evaluation.robustness import opposite_task
     from robodual.policies import from_pretrained
     from robodual.specialist.diffusion import sample
+    from robodual.specialist.sampling import SamplingOptions
 
     loaded = from_pretrained(args.policy)
     if loaded.kind not in ("specialist", "dual"):
         sys.exit(f"diagnose_guidance: needs a specialist-only or dual policy, got a {loaded.kind} one")
     dual = loaded.kind == "dual"
     policy = loaded.specialist if dual else loaded  # the specialist samples; a dual's generalist conditions it
-    if args.timestep_spacing:
-        policy.set_timestep_spacing(args.timestep_spacing)
-    if args.guidance_interval:
-        try:
-            low, high = (float(v) for v in args.guidance_interval.split(","))
-            policy.set_guidance_interval(low, high)
-        except ValueError as e:
-            sys.exit(f"diagnose_guidance: --guidance-interval: {e}")
-    spec = policy.config.specialist
+    try:
+        interval = tuple(float(v) for v in args.guidance_interval.split(",")) if args.guidance_interval else None
+        policy.set_sampling(SamplingOptions(timestep_spacing=args.timestep_spacing or None, guidance_interval=interval))
+    except ValueError as e:
+        sys.exit(f"diagnose_guidance: {e}")
+    spec = policy.model.cfg  # the config sampling uses (the checkpoint's with these options)
     image_keys = list(loaded.image_keys)
     scales = [float(s) for s in args.scales.split(",")]
     ds = LeRobotDataset(args.dataset)

@@ -11,6 +11,7 @@ from robodual.evaluation.rollout import (
     parse_seeds,
     summarize,
 )
+from robodual.specialist.sampling import SamplingOptions
 
 
 def test_parse_seeds():
@@ -450,12 +451,13 @@ def test_timestep_spacing_is_an_evaluation_time_override():
     act = _fixed_action(policy)
 
     before = act()
-    policy.set_timestep_spacing("leading")
+    policy.set_sampling(SamplingOptions(timestep_spacing="leading"))
     policy.scheduler.set_timesteps(policy.config.specialist.num_inference_steps)
     assert policy.scheduler.timesteps.tolist() == [80, 60, 40, 20, 0]
     assert not np.allclose(before, act())
+    assert policy.config.specialist.timestep_spacing == "linspace"  # the saved config is never changed
     with pytest.raises(ValueError, match="timestep_spacing must be one of"):
-        policy.set_timestep_spacing("first")
+        policy.set_sampling(SamplingOptions(timestep_spacing="first"))
     with pytest.raises(ValueError, match="timestep_spacing must be 'leading' or 'trailing' or 'linspace'"):
         EvalConfig(policy="p", tasks="t", out="o", timestep_spacing="first")
 
@@ -468,19 +470,23 @@ def test_guidance_interval_is_an_evaluation_time_override():
     from robodual.evaluation.config import EvalConfig
 
     policy = _tiny_text_policy()
-    policy.set_guidance_scale(3.0)
+    saved = policy.config.specialist.to_dict()
+    policy.set_sampling(SamplingOptions(guidance_scale=3.0))
     act = _fixed_action(policy)
 
     first = act()  # the default interval: the first step only
-    policy.set_guidance_interval(0.0, 1.0)
+    policy.set_sampling(SamplingOptions(guidance_scale=3.0, guidance_interval=(0.0, 1.0)))
     assert not np.allclose(first, act())  # every step
     every = act()
-    policy.set_guidance_interval(0.9, 1.0)
-    assert policy.config.specialist.guidance_interval == (0.9, 1.0)
+    policy.set_sampling(SamplingOptions(guidance_scale=3.0, guidance_interval=(0.9, 1.0)))
+    assert policy.model.cfg.guidance_interval == (0.9, 1.0) and policy.guidance_scale == 3.0
     assert not np.allclose(every, act())
     with pytest.raises(ValueError, match="guidance_interval must be two numbers"):
-        policy.set_guidance_interval(0.9, 0.1)
-    assert policy.config.specialist.guidance_interval == (0.9, 1.0)
+        policy.set_sampling(SamplingOptions(guidance_interval=(0.9, 0.1)))
+    assert policy.model.cfg.guidance_interval == (0.9, 1.0)  # a refused value leaves the policy as it was
+    assert policy.config.specialist.to_dict() == saved  # deploy-time options are never written back
+    resolved = policy.sampling.resolved(policy.config.specialist)
+    assert resolved.timestep_spacing == "linspace" and resolved.num_inference_steps == 5
     with pytest.raises(ValueError, match="eval config: guidance_interval must be two numbers low,high"):
         EvalConfig(policy="p", tasks="t", out="o", guidance_interval=(1.0, 0.5))
     a = build_parser().parse_args(["eval", "--policy", "p", "--tasks", "t", "--out", "o", "--guidance-interval", "0.9,1"])

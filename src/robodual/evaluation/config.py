@@ -143,6 +143,14 @@ class EvalConfig:
                                  "evaluate --variations and --opposite in separate runs")
 
     @property
+    def sampling(self):
+        """The specialist's sampling options this evaluation sets (None fields: the checkpoint's)."""
+        from ..specialist.sampling import SamplingOptions
+
+        return SamplingOptions(guidance_scale=self.guidance_scale, guidance_interval=self.guidance_interval,
+                               timestep_spacing=self.timestep_spacing, inference=self.inference)
+
+    @property
     def dual_flags(self) -> dict:
         return {"runtime": self.runtime, "generalist_latency": self.generalist_latency,
                 "staleness_limit": self.staleness_limit, "generalist_every": self.generalist_every}
@@ -221,22 +229,16 @@ def run_eval(cfg: EvalConfig) -> dict:
         if not scenes:
             raise ValueError(f"--opposite: none of {tasks} shares its scene with an opposite task "
                              "(drawer, door, window open/close)")
+    from ..specialist.sampling import SamplingOptions
+
     policy = from_pretrained(cfg.policy, device=cfg.device)
     check_unseen_seeds(policy, tasks, seeds)
-    if cfg.guidance_scale is not None:
-        policy.set_guidance_scale(cfg.guidance_scale)
-    specialist = getattr(policy, "specialist", policy)  # a dual policy's, or the specialist itself
-    if hasattr(specialist, "inference"):
-        specialist.inference = cfg.inference
-        if cfg.timestep_spacing is not None:
-            specialist.set_timestep_spacing(cfg.timestep_spacing)
-        if cfg.guidance_interval is not None:
-            specialist.set_guidance_interval(*cfg.guidance_interval)
-    elif cfg.inference != "auto" or cfg.timestep_spacing is not None or cfg.guidance_interval is not None:
-        flag = (f"--inference {cfg.inference}" if cfg.inference != "auto"
-                else f"--timestep-spacing {cfg.timestep_spacing}" if cfg.timestep_spacing is not None
-                else "--guidance-interval")
-        raise ValueError(f"{flag}: a {policy.kind} policy has no specialist to sample")
+    if hasattr(policy, "sampling"):  # a specialist or dual policy
+        policy.set_sampling(cfg.sampling)
+    elif cfg.sampling != SamplingOptions():
+        set_flags = [f"--{k.replace('_', '-')}" for k, v in cfg.sampling.to_dict().items()
+                     if v is not None and v != "auto"]
+        raise ValueError(f"{', '.join(set_flags)}: a {policy.kind} policy has no specialist to sample")
     if cfg.replan_every is not None:
         if policy.kind != "generalist":
             raise ValueError("--replan-every applies to generalist-only policies")
@@ -257,6 +259,9 @@ def run_eval(cfg: EvalConfig) -> dict:
 
         policy = RuntimePolicy(dual, factory(), mode, factory=factory)
     extra = {"instructions": cfg.instructions, "inference": cfg.inference}
+    if hasattr(policy, "sampling"):  # what it sampled with, every setting resolved
+        spec = getattr(policy, "specialist", policy)
+        extra["sampling"] = spec.sampling.resolved(spec.config.specialist).to_dict()
     if cfg.timestep_spacing is not None:
         extra["timestep_spacing"] = cfg.timestep_spacing
     if cfg.guidance_interval is not None:

@@ -39,8 +39,9 @@ class Policy(Protocol):
     def select_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         """One control step: an observation dict (dataset feature keys) -> one action (action_dim,)."""
 
-    def set_guidance_scale(self, scale: float) -> None:
-        """Set the classifier-free guidance scale (a ValueError for policies without a specialist)."""
+    def set_sampling(self, options) -> None:
+        """Sample with these `specialist.sampling.SamplingOptions` from now on (deploy time; the
+        saved config is unchanged). A ValueError for policies without a specialist."""
 
 
 POLICY_CLASSES = {

@@ -71,14 +71,13 @@ class DualPolicy:
     def chunk_size(self) -> int:
         return self.specialist.chunk_size
 
-    def set_guidance_scale(self, scale: float) -> None:
-        self.specialist.set_guidance_scale(scale)
+    def set_sampling(self, options) -> None:
+        """The specialist's sampling options (`SpecialistPolicy.set_sampling`)."""
+        self.specialist.set_sampling(options)
 
-    def set_timestep_spacing(self, spacing: str) -> None:
-        self.specialist.set_timestep_spacing(spacing)
-
-    def set_guidance_interval(self, low: float, high: float) -> None:
-        self.specialist.set_guidance_interval(low, high)
+    @property
+    def sampling(self):
+        return self.specialist.sampling
 
     @property
     def image_size(self) -> int:

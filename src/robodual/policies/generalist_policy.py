@@ -88,8 +88,9 @@ class GeneralistPolicy(PreTrainedPolicy):
     def device(self) -> torch.device:
         return self.generalist.device
 
-    def set_guidance_scale(self, scale: float) -> None:
-        raise ValueError("guidance applies to policies with a specialist; this is a generalist-only policy")
+    def set_sampling(self, options) -> None:
+        raise ValueError("sampling options (guidance, timestep spacing, inference) apply to policies with a "
+                         "specialist; this is a generalist-only policy")
 
     # --- control ------------------------------------------------------------------------------
     def reset(self) -> None:

@@ -4,6 +4,7 @@ and inference share, text conditioning, sampling, temporal aggregation, and save
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,7 @@ from ..specialist.aggregation import TemporalAggregator
 from ..specialist.configuration import SpecialistConfig
 from ..specialist.diffusion import INFERENCE_MODES, make_scheduler, sample, training_loss
 from ..specialist.modeling import SpecialistModel
+from ..specialist.sampling import SamplingOptions
 from .conditioning import shifted_window
 from .guard import check_action, check_observation, state_bounds
 from .pretrained import WEIGHTS_NAME, PreTrainedPolicy
@@ -167,9 +169,8 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
             raise ValueError(f"inference must be one of {INFERENCE_MODES}, got {inference!r}")
         self.config = config
         self.stats = stats
-        self.inference = inference
         self.model = SpecialistModel(config.specialist)
-        self.scheduler = make_scheduler(config.specialist)
+        self.set_sampling(SamplingOptions(inference=inference))
         self._text: TextEmbedder | None = None
         self.control_state = self.new_state()  # what select_action acts on (one environment)
         self.clipped_states = 0  # control steps whose state was clipped into the trained range
@@ -213,36 +214,27 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
 
     @property
     def guidance_scale(self) -> float:
-        return float(self.config.specialist.guidance_scale)
+        """The scale sampling uses (the checkpoint's unless `set_sampling` overrode it)."""
+        return float(self.model.cfg.guidance_scale)
 
-    def set_guidance_scale(self, scale: float) -> None:
-        """Classifier-free guidance scale for sampling (1 = no guidance; the paper's is 3)."""
-        scale = float(scale)
-        if not np.isfinite(scale) or scale < 0:
-            raise ValueError(f"guidance_scale must be a finite number >= 0, got {scale}")
-        self.config.specialist.guidance_scale = scale
+    def set_sampling(self, options: SamplingOptions) -> None:
+        """Sample with `options` from now on (deploy time: evaluation, serving, export): their set
+        fields override the checkpoint's, which `config` keeps unchanged (it is what is saved).
+        The model samples from a copy of its config with the options applied."""
+        if not isinstance(options, SamplingOptions):
+            raise ValueError(f"set_sampling takes SamplingOptions, got {type(options).__name__}")
+        cfg = options.apply_to(self.config.specialist)  # validated before anything changes
+        self.sampling = options
+        self.model.cfg = cfg
+        self.scheduler = make_scheduler(cfg)
 
-    def set_guidance_interval(self, low: float, high: float) -> None:
-        """The noise levels guidance applies to (`SpecialistConfig.guidance_interval`, t / (T - 1)
-        of a step's timestep; (0, 1): every step, the paper's). A deploy-time choice."""
-        spec = self.config.specialist
-        before, spec.guidance_interval = spec.guidance_interval, (low, high)
-        try:
-            spec.validate()
-        except ValueError:
-            spec.guidance_interval = before  # a refused value leaves the policy as it was
-            raise
+    @property
+    def inference(self) -> str:
+        return self.sampling.inference
 
-    def set_timestep_spacing(self, spacing: str) -> None:
-        """Which of the training steps sampling visits (`SpecialistConfig.timestep_spacing`):
-        "linspace" (default: from the last training step down to 0), "trailing" (from the last
-        training step, in steps of T // steps) or "leading" (diffusers' DDIM default). A deploy-time choice: training draws every step either way."""
-        from ..specialist.configuration import TIMESTEP_SPACINGS
-
-        if spacing not in TIMESTEP_SPACINGS:
-            raise ValueError(f"timestep_spacing must be one of {TIMESTEP_SPACINGS}, got {spacing!r}")
-        self.config.specialist.timestep_spacing = spacing
-        self.scheduler = make_scheduler(self.config.specialist)
+    @inference.setter
+    def inference(self, mode: str) -> None:
+        self.set_sampling(dataclasses.replace(self.sampling, inference=mode))
 
     # --- conditioning: the one builder of training and inference ------------------------------
     def generalist_actions_to_specialist(self, actions: torch.Tensor) -> torch.Tensor:
