@@ -321,3 +321,20 @@ def test_after_a_stale_hold_aggregation_restarts_in_step_with_the_ticks(dual):
             # nothing the specialist predicted before the hold may be executed after it
             assert not p.specialist.aggregator._chunks and p.specialist.aggregator.step == 0
     assert held > 0
+
+
+def test_dual_policy_select_action_is_the_blocking_loop_and_a_new_instruction_starts_afresh(dual):
+    """DualPolicy.select_action runs the runtime's blocking loop: the generalist every
+    `generalist_every` ticks, and a new instruction replans at once and restarts aggregation
+    (before, its old output kept conditioning the new task until the next call)."""
+    p = from_pretrained(dual["dual"])
+    every = p.generalist_every
+    ticks = []
+    for i in range(every + 1):
+        assert np.isfinite(p.select_action(obs(i), "push the block")).all()
+        ticks.append(p.last_output.tick)
+    assert ticks == [0] * every + [every]  # a new plan every `every` ticks
+    p.select_action(obs(every + 1), "open the drawer")
+    assert p.last_output.tick == every + 1 and len(p.specialist.aggregator._chunks) == 1
+    p.reset()
+    assert p.last_output is None

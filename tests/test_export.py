@@ -305,7 +305,7 @@ def test_a_trained_dual_system_exported_from_its_run_acts_as_the_dual_policy(dua
         noise = torch.randn(1, runner.chunk_size, runner.action_dim)[0].numpy()
         torch.manual_seed(200 + t)
         a = policy.select_action(obs, "push the block")
-        g = policy._out  # the generalist output this tick used, and its age
+        g = policy.last_output  # the generalist output this tick used, and its age
         b = runner.select_action(obs, generalist_actions=g.actions[0].numpy(), generalist_latents=g.latents[0].numpy(),
                                  generalist_latents_mask=g.latents_mask[0].numpy(), age=t - g.tick, noise=noise)
         worst = max(worst, float(np.abs(a - b).max()))

@@ -15,7 +15,7 @@ ALLOWED = {
     "envs": {"(root)", "data"},
     "specialist": {"(root)"},
     "generalist": {"(root)", "common", "specialist"},
-    "policies": {"(root)", "common", "data", "specialist", "generalist"},
+    "policies": {"(root)", "common", "data", "specialist", "generalist", "runtime"},
     "runtime": {"(root)"},
     "training": {"(root)", "common", "data", "specialist", "generalist", "policies"},
     "evaluation": {"(root)", "common", "data", "envs", "specialist", "generalist", "policies", "runtime"},

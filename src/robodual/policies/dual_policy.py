@@ -1,10 +1,12 @@
 """The dual system as a user-facing policy: a specialist trained with a generalist, and that
 generalist (loaded from the path the specialist's checkpoint names, checked by fingerprint).
 
-`select_action` runs the two in one blocking loop, the paper's scheme: the generalist on every
-`generalist_every`-th tick (default k_s), the specialist on every tick with the shifted window
-set by the ticks since. For real asynchrony (a generalist worker beside the control loop) build
-a runtime from it: `robodual.runtime.make_runtime(policy, mode="process" | "simulated" | "sync")`.
+`select_action` runs the two through the runtime's blocking loop (`runtime.SyncChannel`), the
+paper's scheme: the generalist on every `generalist_every`-th tick (default k_s), the specialist on
+every tick with the shifted window set by the ticks since; a new instruction drops the old one's
+outputs and aggregation, as every runtime does. For real asynchrony (a generalist worker beside
+the control loop) build a runtime from it: `robodual.runtime.make_runtime(policy, mode="process" |
+"simulated" | "sync")`.
 """
 
 from __future__ import annotations
@@ -55,41 +57,35 @@ class DualPolicy:
         keys = list(self.specialist.image_keys)
         return keys + [k for k in self.generalist.config.image_keys if k not in keys]
 
-    @property
-    def action_dim(self) -> int:
-        return self.specialist.action_dim
+    #: what a dual policy is of its specialist (its action space, state, chunk, image size,
+    #: device, sampling options)
+    FROM_SPECIALIST = ("action_dim", "proprio_dim", "state_key", "chunk_size", "image_size", "device", "sampling",
+                       "set_sampling")
 
-    @property
-    def proprio_dim(self) -> int | None:
-        return self.specialist.proprio_dim
-
-    @property
-    def state_key(self) -> str:
-        return self.specialist.state_key
-
-    @property
-    def chunk_size(self) -> int:
-        return self.specialist.chunk_size
-
-    def set_sampling(self, options) -> None:
-        """The specialist's sampling options (`SpecialistPolicy.set_sampling`)."""
-        self.specialist.set_sampling(options)
-
-    @property
-    def sampling(self):
-        return self.specialist.sampling
-
-    @property
-    def image_size(self) -> int:
-        return self.specialist.image_size
-
-    @property
-    def device(self) -> torch.device:
-        return self.specialist.device
+    def __getattr__(self, name: str):
+        if name in DualPolicy.FROM_SPECIALIST:
+            return getattr(self.specialist, name)
+        raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 
     def reset(self) -> None:
         self.specialist.reset()
-        self._tick, self._out = 0, None
+        self._runtime = None  # built at the first step: the blocking loop of robodual.runtime
+
+    @property
+    def last_output(self) -> GeneralistOutput | None:
+        """The generalist output the last `select_action` was conditioned on (its `tick` gives
+        its age), or None before the first."""
+        latest = None if self._runtime is None else self._runtime.latest
+        return None if latest is None else latest.output
+
+    def _sync_runtime(self):
+        from ..runtime import SyncChannel
+        from ..runtime.dual_runtime import DualRuntime
+
+        # a limit that covers the loop's own ages (0 .. every - 1): it never holds
+        limit = max(int(self.specialist.config.latency_max or 0), self.generalist_every - 1)
+        return DualRuntime(self.specialist, SyncChannel(self.generalist, self.generalist_every), k_g=self.k_g,
+                           image_keys=list(self.generalist.config.image_keys), staleness_limit=limit)
 
     @torch.no_grad()
     def generate(self, obs: dict[str, np.ndarray], instruction: str, tick: int) -> GeneralistOutput:
@@ -100,11 +96,13 @@ class DualPolicy:
 
     def select_action(self, obs: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         check_observation(self, obs, state_margin=math.inf)  # before the generalist sees it
-        if self._out is None or self._tick - self._out.tick >= self.generalist_every:
-            self._out = self.generate(obs, instruction, self._tick)
-        action = self.specialist.select_action(obs, instruction, generalist=self._out, age=self._tick - self._out.tick)
-        self._tick += 1
-        return action
+        if self._runtime is None:
+            import warnings
+
+            with warnings.catch_warnings():  # the limit past latency_max is this loop's own cycle
+                warnings.simplefilter("ignore")
+                self._runtime = self._sync_runtime()
+        return self._runtime.step(obs, instruction)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu", generalist: str | Path | None = None,
