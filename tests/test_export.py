@@ -312,3 +312,32 @@ def test_a_trained_dual_system_exported_from_its_run_acts_as_the_dual_policy(dua
         actions.append(a)
     assert worst < TOL * 10, worst
     assert np.ptp(np.stack(actions), axis=0).max() > 1e-3  # a function of its inputs, not a constant
+
+
+@pytest.mark.parametrize("mode", ["min_max", "mean_std"])
+def test_the_clients_numpy_copies_match_the_functions_they_mirror(mode):
+    """The robot client must not import torch, so it carries numpy copies of the normalisation,
+    the image resize and temporal aggregation; each is held to the function it mirrors."""
+    from robodual.common.images import images_to_tensor
+    from robodual.data.stats import NormStats
+    from robodual.specialist.aggregation import TemporalAggregator
+    from robodual_client.exported import _Aggregator, _Norm, _Resizer
+
+    rng = np.random.default_rng(0)
+    lo = rng.normal(size=5)
+    ns = NormStats(mean=rng.normal(size=5), std=rng.uniform(0.1, 2, 5), min=lo, max=lo + np.array([1, 2, 0, 3, 1e-9]),
+                   mode=mode)
+    norm = _Norm(ns.to_dict())
+    x = rng.normal(size=(7, 5)).astype(np.float32)
+    np.testing.assert_allclose(norm.normalize(x), ns.normalize(x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(norm.unnormalize(x), ns.unnormalize(x), rtol=1e-5, atol=1e-5)
+    img = rng.integers(0, 256, (37, 23, 3), dtype=np.uint8)
+    for size in (16, 23, 64):
+        np.testing.assert_allclose(_Resizer()(img, size), images_to_tensor(img, size, "cpu")[0].numpy(), atol=2e-6)
+    ref, mine = TemporalAggregator(4, 0.1), _Aggregator(4, 0.1)
+    for t in range(9):
+        chunk = rng.normal(size=(4, 3)).astype(np.float32)
+        if t % 3 != 2:  # some ticks add no chunk (the open-loop steps between replans)
+            ref.add(chunk)
+            mine.add(chunk)
+        np.testing.assert_allclose(mine.pop(), ref.pop(), rtol=1e-6, atol=1e-6)

@@ -40,6 +40,8 @@ class NonFiniteAction(ValueError):
 
 # --- normalisation (robodual.data.stats.NormStats, numpy only) ----------------------------------
 class _Norm:
+    """`robodual.data.stats.NormStats.normalize` / `unnormalize`, numpy only."""
+
     def __init__(self, d: dict):
         self.mode = d.get("mode", "min_max")
         if self.mode not in ("min_max", "mean_std"):
@@ -89,6 +91,8 @@ def _resize_weights(n_in: int, n_out: int) -> np.ndarray:
 
 
 class _Resizer:
+    """`robodual.common.images.images_to_tensor` (torch's antialiased bilinear resize), numpy only."""
+
     def __init__(self):
         self._w: dict[tuple[int, int], np.ndarray] = {}
 
@@ -113,6 +117,8 @@ class _Resizer:
 
 # --- temporal aggregation (robodual.specialist.aggregation.TemporalAggregator) ------------------
 class _Aggregator:
+    """`robodual.specialist.aggregation.TemporalAggregator`, numpy only."""
+
     def __init__(self, chunk_size: int, m: float):
         self.chunk_size, self.m = chunk_size, m
         self._chunks: deque[tuple[int, np.ndarray]] = deque()
