@@ -268,14 +268,8 @@ def cmd_experiment_report(a: argparse.Namespace) -> None:
     print(f"report written to {write_report(a.dir)}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from ..evaluation.config import EvalConfig
-    from ..specialist.configuration import TIMESTEP_SPACINGS
-    from ..training.config import GeneralistTrainConfig, SpecialistTrainConfig
-
-    p = _Parser(prog="robodual", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def _add_quickstart(sub) -> None:
+    """`robodual quickstart`."""
     q = sub.add_parser("quickstart", help="collect Meta-World demos, train the generalist and the dual specialist on "
                                           "CPU, evaluate the dual policy")
     q.add_argument("--out", default=None,
@@ -290,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no generalist: train and evaluate the specialist alone (about half the time)")
     q.set_defaults(fn=cmd_quickstart)
 
+
+def _add_pretrain(sub) -> None:
+    """`robodual pretrain`."""
     pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipe of tiny-mt50)")
     prsub = pr.add_subparsers(dest="what", required=True, parser_class=_Parser)
     pg = prsub.add_parser("generalist", help="survey the Meta-World experts, collect every task but the held-out "
@@ -308,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: pretraining/<name> of the repository, replaced)")
     pg.set_defaults(fn=cmd_pretrain_generalist)
 
+
+def _add_collect(sub) -> None:
+    """`robodual collect`."""
     c = sub.add_parser("collect", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
     c.add_argument("--env", default="metaworld")
     c.add_argument("--tasks", required=True, help="comma list of task names, or mt10 / mt50")
@@ -320,6 +320,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     c.add_argument("--images", action="store_true", help="store frames as PNG images instead of mp4 video")
     c.set_defaults(fn=cmd_collect)
+
+
+def _add_train(sub) -> None:
+    """`robodual train`."""
+    from ..training.config import GeneralistTrainConfig, SpecialistTrainConfig
 
     t = sub.add_parser("train", help="train a model")
     tsub = t.add_subparsers(dest="what", required=True, parser_class=_Parser)
@@ -337,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
     tg.set_defaults(fn=cmd_train_generalist)
 
+
+def _add_cache(sub) -> None:
+    """`robodual cache`."""
     ca = sub.add_parser("cache", help="precompute model outputs")
     casub = ca.add_subparsers(dest="what", required=True, parser_class=_Parser)
     cg = casub.add_parser("generalist", help="run the generalist once over every dataset frame (and training phrasing) and "
@@ -353,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "task string only (task)")
     cg.set_defaults(fn=cmd_cache_generalist)
 
+
+def _add_serve(sub) -> None:
+    """`robodual serve`."""
     sv = sub.add_parser("serve", help="serve a policy to a robot over a websocket (msgpack messages)")
     sv.add_argument("--policy", required=True, help="a training run or policy directory")
     sv.add_argument("--host", default="127.0.0.1", help="interface to bind (default: localhost only)")
@@ -386,12 +397,21 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--device", default="cpu")
     sv.set_defaults(fn=cmd_serve)
 
+
+def _add_eval(sub) -> None:
+    """`robodual eval`."""
+    from ..evaluation.config import EvalConfig
+    from ..specialist.configuration import TIMESTEP_SPACINGS
+
     e = sub.add_parser("eval", help="roll out a policy in simulation")
     add_config_args(e, EvalConfig, choices={"runtime": ["simulated", "sync"],
                                             "inference": ["auto", "ort", "fast", "eager"],
                                             "timestep_spacing": list(TIMESTEP_SPACINGS)})
     e.set_defaults(fn=cmd_eval)
 
+
+def _add_bench(sub) -> None:
+    """`robodual bench`."""
     b = sub.add_parser("bench", help="measure speed")
     bsub = b.add_subparsers(dest="what", required=True, parser_class=_Parser)
     bs = bsub.add_parser("specialist", help="latency of one control step at batch 1")
@@ -419,6 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--json", action="store_true", help="one line of JSON")
     bd.set_defaults(fn=cmd_bench_dual)
 
+
+def _add_export(sub) -> None:
+    """`robodual export`."""
     ex = sub.add_parser("export", help="write a self-contained specialist artefact for deployment (ONNX)")
     ex.add_argument("--policy", required=True, help="a specialist or dual training run or policy directory")
     ex.add_argument("--out", required=True, help="the artefact directory (replaced atomically)")
@@ -432,6 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="torch.onnx exporter (torchscript: the legacy tracer, faster to export)")
     ex.set_defaults(fn=cmd_export)
 
+
+def _add_experiment(sub) -> None:
+    """`robodual experiment`."""
     xp = sub.add_parser("experiment", help="run a whole experiment from one config file, and report it")
     xsub = xp.add_subparsers(dest="what", required=True, parser_class=_Parser)
     xr = xsub.add_parser("run", help="run every step of CONFIG not yet done (hash-addressed, resumable), then report")
@@ -465,6 +491,22 @@ def build_parser() -> argparse.ArgumentParser:
     xrep.add_argument("--results", default=None, metavar="DIR",
                       help="with --config: the result store (default: results/<config name>/ beside the config)")
     xrep.set_defaults(fn=cmd_experiment_report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `robodual` command: one subcommand per `_add_*` function."""
+    p = _Parser(prog="robodual", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_quickstart(sub)
+    _add_pretrain(sub)
+    _add_collect(sub)
+    _add_train(sub)
+    _add_cache(sub)
+    _add_serve(sub)
+    _add_eval(sub)
+    _add_bench(sub)
+    _add_export(sub)
+    _add_experiment(sub)
     return p
 
 
