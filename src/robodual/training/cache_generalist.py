@@ -199,12 +199,41 @@ def cache_generalist(
     pg = _process_group()
     rank, world = (pg.get_rank(), pg.get_world_size()) if pg else (0, 1)
 
-    # The first rank opens (and so validates) the cache; the others follow its answer.
+    writer, (skipped, total, shard, complete) = _open(pg, rank, out, generalist_fingerprint, ds, shard_frames,
+                                                      latents_dtype, resume, phr)
+
+    t0 = time.perf_counter()
+    plan = [] if complete else _plan(skipped, total, shard, int(batch_size))
+    mine = plan[rank * len(plan) // world:(rank + 1) * len(plan) // world]
+    try:
+        if not complete:
+            failure = _compute(generalist, ds, image_keys, phr, V, mine, writer, out, rank, shard, progress)
+            _raise_everywhere(pg, failure, "computing")
+            merged = None
+            if rank == 0:
+                try:
+                    for q in range(1, world):
+                        _merge(writer, out, q, plan[q * len(plan) // world:(q + 1) * len(plan) // world])
+                    writer.finish()
+                except Exception as e:  # noqa: BLE001 (handed to every rank)
+                    merged = e
+            _raise_everywhere(pg, merged, "merging")
+    finally:
+        if writer is not None:
+            writer.close()
+        if pg and rank == 0:
+            remove_parts(out)
+    return _summary(out, total, skipped, world, sum(b1 - b0 for b0, b1, _ in mine), time.perf_counter() - t0)
+
+
+def _open(pg, rank: int, out, fingerprint: str, ds, shard_frames: int, latents_dtype, resume: bool, phr):
+    """The first rank opens (and so validates) the cache; the others follow its answer. Returns
+    (the writer, None on other ranks; (committed records, total records, shard size, complete))."""
     writer, state = None, None
     if rank == 0:
         try:
             writer = GeneralistCacheWriter(
-                out, generalist_fingerprint=generalist_fingerprint, dataset=ds, shard_frames=shard_frames,
+                out, generalist_fingerprint=fingerprint, dataset=ds, shard_frames=shard_frames,
                 latents_dtype=latents_dtype, resume=resume, phrasings=phr,
             )
             if pg:
@@ -216,41 +245,23 @@ def cache_generalist(
         box = [state]
         pg.broadcast_object_list(box, src=0)
         state = box[0]
-    err, skipped, total, shard, complete = state
-    if err is not None:
-        raise ValueError(err)
+    if state[0] is not None:
+        raise ValueError(state[0])
+    return writer, state[1:]
 
-    t0 = time.perf_counter()
-    plan = [] if complete else _plan(skipped, total, shard, int(batch_size))
-    mine = plan[rank * len(plan) // world:(rank + 1) * len(plan) // world]
-    try:
-        if not complete:
-            failure = _compute(generalist, ds, image_keys, phr, V, mine, writer, out, rank, shard, progress)
-            if pg:
-                _raise_any(pg, failure, "computing")
-            elif failure is not None:
-                raise failure
-            merged = None
-            if rank == 0:
-                try:
-                    for q in range(1, world):
-                        _merge(writer, out, q, plan[q * len(plan) // world:(q + 1) * len(plan) // world])
-                    writer.finish()
-                except Exception as e:  # noqa: BLE001 (handed to every rank)
-                    merged = e
-            if pg:
-                _raise_any(pg, merged, "merging")
-            elif merged is not None:
-                raise merged
-    finally:
-        if writer is not None:
-            writer.close()
-        if pg and rank == 0:
-            remove_parts(out)
-    seconds = time.perf_counter() - t0
+
+def _raise_everywhere(pg, failure: BaseException | None, what: str) -> None:
+    """A failure on any rank raised on every rank (one process: the failure itself)."""
+    if pg:
+        _raise_any(pg, failure, what)
+    elif failure is not None:
+        raise failure
+
+
+def _summary(out, total: int, skipped: int, world: int, mine_records: int, seconds: float) -> dict:
+    """What `cache_generalist` returns."""
     cache = GeneralistCache(out)
     computed = total - skipped
-    mine_records = sum(b1 - b0 for b0, b1, _ in mine)
     return {
         "out": str(Path(out)),
         "total_frames": cache.total_frames,
