@@ -168,7 +168,9 @@ def test_only_keeps_what_the_named_policies_need_with_the_full_plans_directories
     assert all(s.hash in full for s in part.steps)  # the same steps and directories, not new ones
     titles = [s.title for s in part.steps]
     # the dual ablation at its one size (2), its generalist trained there but not evaluated, and the data
-    assert [s.kind for s in part.steps].count("eval") == 1 and any("eval dual-no-latents @ 2" in t for t in titles)
+    # (two evaluations: the clean scene and the smoke config's second scene)
+    assert [s.kind for s in part.steps].count("eval") == 2 and "eval dual-no-latents @ 2 (train)" in titles
+    assert "eval dual-no-latents @ 2 (train, distractors)" in titles
     assert any("train generalist generalist @ 2" in t for t in titles)
     assert not any("generalist @ 1" in t or t.startswith("eval generalist") or "specialist specialist" in t
                    for t in titles), titles
@@ -216,8 +218,9 @@ def test_the_plan_shares_steps_and_hashes_only_inputs():
     kinds = [s.kind for s in plan.steps]
     assert kinds.count("collect") == 1 and kinds.count("subset") == 2 and kinds.count("train_generalist") == 2
     assert kinds.count("cache") == 2  # one per generalist and size, shared by both dual policies
-    # 3 policies at 2 sizes + the ablation at 1; heldout at the largest size, not for the ablation: 7 + 3
-    assert kinds.count("train_specialist") == 5 and kinds.count("eval") == 10 and kinds.count("bench") == 1
+    # 3 policies at 2 sizes + the ablation at 1; heldout at the largest size, not for the ablation: 7 + 3;
+    # the second scene (distractors) at the largest size for every evaluated policy: + 4
+    assert kinds.count("train_specialist") == 5 and kinds.count("eval") == 14 and kinds.count("bench") == 1
     for s in plan.steps:  # dependencies come first
         assert all(plan.steps.index(d) < plan.steps.index(s) for d in s.deps.values())
     # execution settings are not inputs; a budget is, and only for its policy's steps
@@ -227,20 +230,21 @@ def test_the_plan_shares_steps_and_hashes_only_inputs():
     raw["policy"][0]["train"]["steps"] = 3
     changed = {s.title for s, t in zip(plan.steps, Plan(parse_config(raw)).steps) if s.hash != t.hash}
     assert changed == {"train specialist specialist @ 1", "train specialist specialist @ 2",
-                       "eval specialist @ 1 (train)", "eval specialist @ 2 (train)", "eval specialist @ 2 (heldout)"}
+                       "eval specialist @ 1 (train)", "eval specialist @ 2 (train)", "eval specialist @ 2 (heldout)",
+                       "eval specialist @ 2 (train, distractors)"}
     # a guidance-only variant shares its training with the policy it varies
     raw = _raw()
     raw["policy"].append({**raw["policy"][2], "name": "dual-g1", "ablates": "dual", "guidance_scale": 1.0, "sizes": [2]})
     plan2 = Plan(parse_config(raw))
     assert len([s for s in plan2.steps if s.kind == "train_specialist"]) == 5
-    assert len([s for s in plan2.steps if s.kind == "eval"]) == 10 + 1
+    assert len([s for s in plan2.steps if s.kind == "eval"]) == 14 + 2  # its clean and its distractors scene
     # so do evaluation-time spacing and staleness variants; setting them changes only their evaluation
     raw["policy"].append({**raw["policy"][2], "name": "dual-leading", "ablates": "dual", "timestep_spacing": "leading",
                           "staleness_limit": 7, "guidance_interval": [0.9, 1], "sizes": [2]})
     plan3 = Plan(parse_config(raw))
     assert len([s for s in plan3.steps if s.kind == "train_specialist"]) == 5
     evals = {s.title: s for s in plan3.steps if s.kind == "eval"}
-    assert len(evals) == 10 + 2
+    assert len(evals) == 14 + 4
     lead = evals["eval dual-leading @ 2 (train)"]
     assert lead.params["timestep_spacing"] == "leading" and lead.params["staleness_limit"] == 7
     assert lead.params["guidance_interval"] == [0.9, 1.0]
@@ -333,7 +337,8 @@ def test_a_changed_budget_reruns_only_that_policys_steps(tiny, tmp_path):
     cfg = parse_config(raw)
     res = run_experiment(cfg, root, InlineExecutor(), progress=False, report=False)
     titles = sorted(s.title for s in Plan(cfg).steps if s.name in res["ran"])
-    assert titles == ["eval dual-no-latents @ 2 (train)", "train dual dual-no-latents @ 2"]
+    assert titles == ["eval dual-no-latents @ 2 (train)", "eval dual-no-latents @ 2 (train, distractors)",
+                      "train dual dual-no-latents @ 2"]
     train = next(s for s in Plan(cfg).steps if s.title == "train dual dual-no-latents @ 2")
     summary = json.loads((train.directory(root) / "run" / "train_summary.json").read_text())
     assert summary["steps"] == 3
@@ -498,7 +503,7 @@ def test_the_report_of_another_config_over_a_shared_directory(tiny, tmp_path):
     results = json.loads((other / "results.json").read_text())
     assert "dual-g5" in [p["name"] for p in results["config"]["policies"]]
     page = (other / "report.html").read_text()
-    assert "1 step(s) have not finished" in page and page.count('<video class="ep"') == 4
+    assert "2 step(s) have not finished" in page and page.count('<video class="ep"') == 4
     # no steps and no stored results (a config elsewhere has its own, empty, store)
     assert main(["experiment", "report", str(tmp_path / "none"), "--config", str(_write(tmp_path, raw=_raw()))]) == 2
 
@@ -516,6 +521,9 @@ def test_the_report_is_self_contained(tiny):
     # paraphrase robustness pairs each policy's training-instruction episodes with its held-out ones
     robust = page[page.index("<h2>Paraphrase robustness</h2>"):page.index("<h2>Control rate")]
     assert "<th>train / heldout</th>" in robust
+    scenes = page[page.index("<h2>Scene variations</h2>"):page.index("<h2>Control rate")]
+    assert "<th>clean / distractors</th>" in scenes
+    assert re.search(r"<tr><th>dual</th>.*?<td>\d+ / \d+, p = [0-9.e-]+</td></tr>", scenes)
     assert re.search(r"<tr><th>specialist</th>.*?<td>\d+ / \d+, p = [0-9.e-]+</td></tr>", robust)
 
 
@@ -631,6 +639,7 @@ def test_opposite_runs_only_with_the_paraphrase_sets_and_is_reported(tmp_path):
     raw["data"]["tasks"] = ["drawer-open", "handle-press"]
     raw["eval"]["instructions"] = ["train", "heldout"]
     raw["eval"]["opposite"] = True
+    raw["eval"]["scenes"] = ["clean"]  # the opposite-task runs use the clean scene
     plan = Plan(parse_config(raw))
     evals = [s for s in plan.steps if s.kind == "eval"]
     assert {s.params["instructions"]: s.params.get("opposite", False) for s in evals} == {"train": False, "heldout": True}

@@ -21,7 +21,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian: apt-get install chromium)")
 
 SECTIONS = ["Claims", "Success per policy and task", "Success per task", "Data efficiency", "Ablations",
-            "Paraphrase robustness", "Control rate and latency", "First episodes", "Configuration",
+            "Paraphrase robustness", "Scene variations", "Control rate and latency", "First episodes", "Configuration",
             "Machine and cost"]
 
 

@@ -258,25 +258,26 @@ def test_eval_config_validates_and_the_cli_takes_the_flag():
         assert config_from_args(EvalConfig, args).variations == "background,distractors"
 
 
-def test_experiment_variations_reach_the_eval_steps_only():
+def test_experiment_scenes_add_paired_evaluations_and_leave_the_rest_alone():
+    """eval.scenes: the clean scene is evaluated as before (same hashes); each further scene adds
+    one evaluation per evaluated policy at the largest size, with the first instruction set."""
     from experiment_fixtures import TINY_TOML
 
     from robodual.experiment import Plan, parse_config
 
     plain = Plan(parse_config(tomllib.loads(TINY_TOML))).steps
     raw = tomllib.loads(TINY_TOML)
-    raw["eval"]["variations"] = ["Distractors", "lighting"]
+    raw["eval"]["scenes"] = ["clean", "Distractors, lighting"]
     varied = Plan(parse_config(raw)).steps
-    assert [s.title for s in plain] == [s.title for s in varied]
-    for a, b in zip(plain, varied):
-        if a.kind == "eval":
-            assert "variations" not in a.params and "variations" not in a.resolved["eval"]
-            assert b.params["variations"] == "distractors,lighting" == b.resolved["eval"]["variations"]
-            assert a.hash != b.hash
-        else:
-            assert a.hash == b.hash, a.title
-    raw["eval"]["variations"] = "distractors, lighting"  # a comma string is the same list
-    assert [s.hash for s in Plan(parse_config(raw)).steps] == [s.hash for s in varied]
-    raw["eval"]["variations"] = ["fog"]
-    with pytest.raises(ValueError, match="eval.variations: unknown variation 'fog'"):
+    assert {s.hash for s in plain} <= {s.hash for s in varied}  # nothing of the clean plan changed
+    extra = [s for s in varied if s.hash not in {p.hash for p in plain}]
+    assert extra and all(s.kind == "eval" and s.params["variations"] == "distractors,lighting" for s in extra)
+    assert all(s.labels[0]["scene"] == "distractors,lighting" and s.labels[0]["instructions"] == "train"
+               and s.labels[0]["size"] == 2 for s in extra)
+    evaluated = {p["name"] for p in raw["policy"] if p.get("evaluate", True)}
+    assert {s.labels[0]["policy"] for s in extra} == evaluated
+    raw["eval"]["scenes"] = ["clean", "distractors,lighting"]  # one spelling per scene
+    assert sorted(s.hash for s in Plan(parse_config(raw)).steps) == sorted(s.hash for s in varied)
+    raw["eval"]["scenes"] = ["clean", "fog"]
+    with pytest.raises(ValueError, match="eval.scenes: unknown variation 'fog'"):
         parse_config(raw)

@@ -197,10 +197,12 @@ class EvalSpec:
             shared-scene task's scene (drawer, door, window open/close) with its opposite task's
             instructions of that set, and report how often the policy did the scene's task instead
             (`robodual eval --opposite`); needs a task with an opposite in [data].tasks.
-        variations: scene variations every evaluation runs under (`robodual eval --variations`): a
-            list of names or a comma string (position, distractors, background, object-appearance,
-            lighting, camera; docs/generalization.md); unset: the clean scene (and the hashes of
-            evaluations without variations). Not with opposite.
+        scenes: the scenes evaluated: "clean" (the scene collection used) or scene variations
+            (`robodual eval --variations`), a comma string of names (position, distractors,
+            background, object-appearance, lighting, camera; docs/generalization.md). The first
+            is evaluated everywhere; the others at the largest data size with the first
+            instruction set, for every evaluated policy, paired with the first on the same seeds
+            (the report's "Scene variations"). Not with opposite.
     """
 
     episodes: int = 20
@@ -212,25 +214,28 @@ class EvalSpec:
     control_hz: float = 20.0
     generalist_latency: float | None = None
     opposite: bool = False
-    variations: list[str] | None = None
+    scenes: list[str] = field(default_factory=lambda: ["clean"])
 
     def __post_init__(self) -> None:
         w = "eval."
         if not isinstance(self.opposite, bool):
             _fail(w, "opposite", "true or false", self.opposite)
-        if self.variations is not None:
-            from ..envs.variations import VARIATIONS, parse_variations
+        if not _str_list(self.scenes) or len(set(self.scenes)) != len(self.scenes):
+            _fail(w, "scenes", 'distinct scene names: "clean" or comma lists of variations', self.scenes)
+        from ..envs.variations import parse_variations
 
-            v = self.variations
-            if not (isinstance(v, str) or (isinstance(v, list) and all(isinstance(x, str) for x in v))):
-                _fail(w, "variations", f"a list of variation names ({', '.join(VARIATIONS)})", v)
-            try:
-                self.variations = parse_variations(v) or None
+        canonical = []
+        for scene in self.scenes:
+            try:  # one spelling per scene ("Distractors, lighting" is "distractors,lighting")
+                canonical.append("clean" if scene.strip() == "clean" else ",".join(parse_variations(scene)))
             except ValueError as e:
-                raise ValueError(f"experiment config: {w}variations: {e}") from None
-            if self.variations and self.opposite:
-                raise ValueError("experiment config: eval.variations and eval.opposite cannot be combined (the "
-                                 "opposite-task runs use the clean scene)")
+                raise ValueError(f"experiment config: {w}scenes: {e}") from None
+        if len(set(canonical)) != len(canonical):
+            _fail(w, "scenes", "distinct scenes", self.scenes)
+        self.scenes = canonical
+        if self.opposite and self.scenes != ["clean"]:
+            raise ValueError("experiment config: eval.scenes and eval.opposite cannot be combined (the opposite-task "
+                             "runs use the clean scene)")
         if not (_is_int(self.episodes) and self.episodes > 0):
             _fail(w, "episodes", "an integer > 0", self.episodes)
         if not (_is_int(self.seed_start) and self.seed_start >= 0):

@@ -294,11 +294,17 @@ class Plan:
             if not p.evaluate:
                 continue  # trained only, for the dual policies it conditions
             for n in cfg.sizes_of(p):
+                scenes = cfg.eval.scenes
                 for i, spec in enumerate(cfg.eval.instructions):
                     if i > 0 and (n != d.largest or p.ablates):
                         continue  # instruction robustness: the main policies at the largest data size
-                    self._add(self._eval_step(p, n, spec, trained[p.name, n]),
+                    self._add(self._eval_step(p, n, spec, trained[p.name, n], scenes[0]),
                               {"policy": p.name, "size": n, "instructions": spec})
+                if n == d.largest:  # scene variations: every evaluated policy, the first instruction set
+                    spec = cfg.eval.instructions[0]
+                    for scene in scenes[1:]:
+                        self._add(self._eval_step(p, n, spec, trained[p.name, n], scene),
+                                  {"policy": p.name, "size": n, "instructions": spec, "scene": scene})
         if cfg.bench.enabled:
             b = asdict(cfg.bench)
             del b["enabled"]
@@ -310,10 +316,10 @@ class Plan:
                                                    f"{cfg.bench.generalist} generalist)",
                            units=cfg.bench.seconds), {"bench": True})
 
-    def _eval_step(self, p: PolicySpec, n: int, spec: str, train: Step) -> Step:
+    def _eval_step(self, p: PolicySpec, n: int, spec: str, train: Step, scene: str = "clean") -> Step:
         cfg, e = self.cfg, self.cfg.eval
         # videos only where the report shows them: the largest size, the first instruction set
-        videos = e.videos if n == cfg.data.largest and spec == e.instructions[0] else 0
+        videos = e.videos if n == cfg.data.largest and spec == e.instructions[0] and scene == e.scenes[0] else 0
         params = {"env": cfg.data.env, "tasks": ",".join(cfg.data.tasks), "episodes": e.episodes, "seeds": e.seeds,
                   "max_steps": e.max_steps, "videos": videos, "guidance_scale": p.guidance_scale}
         path = cfg.instruction_file(spec)
@@ -335,12 +341,13 @@ class Plan:
             params["staleness_limit"] = p.staleness_limit
         if e.opposite and spec != e.instructions[0]:
             params["opposite"] = True  # set only when on: the other evaluations keep their hashes
-        if e.variations:
-            params["variations"] = ",".join(e.variations)  # set only when given, as above
+        if scene != "clean":
+            params["variations"] = scene  # set only for a varied scene, as above
         resolved = resolved_eval(params)
         if "variations" not in params:  # the field's default (None) is left out: unchanged hashes
             resolved["eval"].pop("variations", None)
-        return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({spec})",
+        where = spec if scene == "clean" else f"{spec}, {scene}"
+        return Step("eval", params, {"policy": train}, title=f"eval {p.name} @ {n} ({where})",
                     units=e.episodes * len(cfg.data.tasks), resolved=resolved)
 
     def write(self, root: Path) -> None:

@@ -235,6 +235,30 @@ def _robustness_html(res: dict) -> str:
     return out + _opposite_html(res)
 
 
+def _scenes_html(res: dict) -> str:
+    """Overall success per policy on each scene variation against the primary scene (same seeds)."""
+    from .results import scene_paired
+
+    names = res.get("scene_names") or ["clean"]
+    if len(names) < 2:
+        return '<p class="na">Only one scene was evaluated (eval.scenes).</p>'
+    size = max(res["sizes"])
+    rows = []
+    for p in res["config"]["policies"]:
+        base = cell(res, p["name"], size)
+        found = {r["scene"]: r for r in res.get("scenes", []) if (r["policy"], r["size"]) == (p["name"], size)}
+        if base is None and not found:
+            continue
+        cells = [_pc(base)] + [_pc(found.get(n)) for n in names[1:]]
+        tests = [f"<td>{_paired_cell(scene_paired(res, p['name'], n))}</td>" for n in names[1:]]
+        rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(cells)}{''.join(tests)}</tr>")
+    head = ["policy"] + names + [f"{names[0]} / {n}" for n in names[1:]]
+    return (f"<p>Overall success at {size} demonstrations per task on each scene (docs/generalization.md), the "
+            f"same seeds as the {html.escape(names[0])} scene. A column \"{html.escape(names[0])} / scene\" counts "
+            "the episodes only the first solved / only the varied scene, with the exact McNemar p-value.</p>"
+            + _table(head, rows))
+
+
 def _opposite_html(res: dict) -> str:
     """How often a shared scene told its opposite task's instructions got the scene's task done."""
     rows_in = res.get("opposite") or []
@@ -338,6 +362,7 @@ def render_html(res: dict, root: Path) -> str:
         ("Data efficiency", _img(eff, "data efficiency") if eff else '<p class="na">Needs two data sizes.</p>'),
         ("Ablations", _ablation_html(res)),
         ("Paraphrase robustness", _robustness_html(res)),
+        ("Scene variations", _scenes_html(res)),
         ("Control rate and latency", _bench_html(res)),
         ("First episodes", _videos_html(res, root)),
         ("Configuration", f"<pre>{html.escape(json.dumps(res['config'], indent=2))}</pre>"),

@@ -56,7 +56,7 @@ def gather(root: Path) -> dict:
     steps_root = root / "steps"
     kinds = {p["name"]: p["kind"] for p in config["policies"]}
     ablates = {p["name"]: p["ablates"] for p in config["policies"]}
-    success, opposite, steps, bench, missing, episodes = [], [], [], None, [], []
+    success, opposite, steps, bench, missing, episodes, scenes = [], [], [], None, [], [], []
     for s in plan["steps"]:
         done = read_done(steps_root / s["dir"])
         if done is None:
@@ -71,6 +71,12 @@ def gather(root: Path) -> dict:
             info = _load_json(info_path)
             outcomes = [[e["task"], int(e["seed"]), bool(e["success"])] for e in info.get("per_episode", [])]
             for label in s["labels"]:
+                if "scene" in label:  # a scene variation: its own table, paired with the primary scene
+                    o = info["overall"]
+                    scenes.append({"policy": label["policy"], "kind": kinds[label["policy"]], "size": label["size"],
+                                   "scene": label["scene"], "n": o["n_episodes"], "successes": o["successes"],
+                                   "pc_success": o["pc_success"], "ci95": o["ci95"], "outcomes": outcomes})
+                    continue
                 if outcomes:
                     episodes.append({"policy": label["policy"], "size": label["size"],
                                      "instructions": label["instructions"], "outcomes": outcomes})
@@ -110,6 +116,7 @@ def gather(root: Path) -> dict:
         "sizes": config["data"]["sizes"], "tasks": _task_order(success),
         "instructions": config["eval"]["instructions"], "success": success, "opposite": opposite, "bench": bench,
         "episodes": episodes,
+        "scenes": scenes, "scene_names": config["eval"].get("scenes", ["clean"]),
         "restored_steps": [s["dir"] for s in steps if s.get("from_store")],
         "stale_results": _load_json(root / "stale_results.json")["stale"] if (root / "stale_results.json").is_file() else [],
     }
@@ -152,6 +159,28 @@ def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None
     oa, ob = outcomes(a, instructions), outcomes(b, instructions_b)
     if not oa or not ob:
         return None
+    shared = sorted(set(oa) & set(ob))
+    if not shared:
+        return None
+    only_a = sum(oa[k] and not ob[k] for k in shared)
+    only_b = sum(ob[k] and not oa[k] for k in shared)
+    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    return {"n": len(shared), "only_a": only_a, "only_b": only_b, "p_value": float(f"{p:.3g}")}
+
+
+def scene_paired(res: dict, policy: str, scene: str) -> dict | None:
+    """The exact McNemar test of `policy` on the primary scene against `scene`, at the largest
+    size with the first instruction set, on the episodes (task, seed) both ran."""
+    from scipy.stats import binomtest
+
+    size, spec = max(res["sizes"]), res["instructions"][0]
+    base = next((e for e in res.get("episodes", []) if (e["policy"], e["size"], e["instructions"]) == (policy, size, spec)),
+                None)
+    row = next((r for r in res.get("scenes", []) if (r["policy"], r["size"], r["scene"]) == (policy, size, scene)), None)
+    if base is None or row is None or not row["outcomes"]:
+        return None
+    oa = {(t, seed): ok for t, seed, ok in base["outcomes"]}
+    ob = {(t, seed): ok for t, seed, ok in row["outcomes"]}
     shared = sorted(set(oa) & set(ob))
     if not shared:
         return None
