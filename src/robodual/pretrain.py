@@ -305,7 +305,8 @@ def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
             "samples_per_s": train.get("samples_per_s"),
             "wall_s": summary.get("times_s", {}).get("train_s"),
         },
-        "machine": {"cpu": _cpu_name(), "threads": torch.get_num_threads(), "accelerator": "none",
+        "machine": {"cpu": _cpu_name(), "threads": json.loads((out / "generalist" / "train_config.json").read_text())
+                    .get("threads") or torch.get_num_threads(), "accelerator": "none",
                     "torch": torch.__version__, "platform": platform.platform()},
         "generalist_only": summary.get("eval"),
         "eval_view": f"{plan.cameras[0]} {plan.image_size} px, at most {plan.eval_max_steps} steps, a new chunk every "
@@ -345,7 +346,7 @@ Left out, and why:
 ## Training
 {t['steps']} steps of batch {t['batch_size']}, AdamW lr {t['lr']} (cosine), next-token loss on the action tokens;
 final training-batch loss {t['final_loss']:.3f}, token accuracy {acc:.3f}; {t['samples_per_s']} samples/s.
-Wall time {wall} on {m['cpu']}, {m['threads']} torch thread(s), no accelerator (torch {m['torch']}).
+Wall time {wall} on {m['cpu']}, {m['threads']} torch thread(s) for training, no accelerator (torch {m['torch']}).
 
 ## Generalist alone, on unseen seeds
 {ev.get('overall_pc_success', float('nan')):.1f}% overall, Wilson 95% {ev.get('overall_ci95')}, seeds {ev.get('seeds')} (collection used

@@ -1,0 +1,40 @@
+"""The pretrained generalist that ships with robodual (`tiny-mt50`): loaded by name, its config,
+its statistics, its card, and one action chunk from a fixed observation."""
+
+import json
+
+import numpy as np
+import torch
+
+from robodual.policies import from_pretrained, resolve_policy_dir
+from robodual.policies.shipped import read_card, shipped_names
+from robodual.pretrain import HELD_OUT_TASKS
+
+
+def test_tiny_mt50_ships_and_loads_by_name_with_its_card():
+    assert "tiny-mt50" in shipped_names()
+    d = resolve_policy_dir("tiny-mt50")  # verifies every file against the card's sha256
+    g = from_pretrained("tiny-mt50")
+    cfg = g.config
+    assert g.kind == "generalist" and cfg.backend == "tiny"
+    assert g.image_keys == ["observation.images.topview"] and cfg.image_size == 64 and g.image_size == 64
+    assert (cfg.action_dim, cfg.chunk_size, cfg.n_bins) == (4, 8, 256)
+    stats = g.action_stats
+    assert stats.min.shape == (4,) and np.all(stats.max > stats.min)
+    card = read_card(d)
+    assert card["data"]["held_out_tasks"] == HELD_OUT_TASKS
+    assert not set(card["data"]["tasks"]) & set(HELD_OUT_TASKS)
+    assert card["data"]["cameras"] == ["topview", "corner2", "corner"]
+    assert len(card["generalist_only"]["per_task_successes"]) >= 10
+    assert (d / "README.md").read_text().startswith("# tiny-mt50")
+    assert sum(p.stat().st_size for p in d.iterdir()) < 25 * 2 ** 20
+
+
+def test_tiny_mt50_decodes_the_same_chunk_from_a_fixed_observation():
+    g = from_pretrained("tiny-mt50")
+    rng = np.random.default_rng(0)
+    images = {"observation.images.topview": rng.integers(0, 256, (1, 64, 64, 3), dtype=np.uint8)}
+    torch.manual_seed(0)
+    chunk = g.predict_chunk(images, ["open the drawer"])
+    assert chunk.shape == (1, 8, 4) and np.isfinite(chunk).all()
+    np.testing.assert_allclose(chunk[0, 0], [0.99609375, 0.99609375, 0.01953125, 0.99609375], atol=1e-5)
