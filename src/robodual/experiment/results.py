@@ -145,8 +145,6 @@ def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None
     it differs from `a`'s (one policy, training instructions against held-out paraphrases: the
     same scenes and noise, other words). `only_a` / `only_b`: the shared episodes only that side
     solved; `p_value`: two-sided exact binomial test of that split at 1/2."""
-    from scipy.stats import binomtest
-
     instructions = instructions or res["instructions"][0]
     instructions_b = instructions_b or instructions
 
@@ -156,7 +154,14 @@ def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None
                 return {(t, seed): ok for t, seed, ok in e["outcomes"]}
         return None
 
-    oa, ob = outcomes(a, instructions), outcomes(b, instructions_b)
+    return mcnemar(outcomes(a, instructions), outcomes(b, instructions_b))
+
+
+def mcnemar(oa: dict | None, ob: dict | None) -> dict | None:
+    """The exact McNemar test of two outcome maps {(task, seed): success} on their shared
+    episodes (None where either is missing or they share none)."""
+    from scipy.stats import binomtest
+
     if not oa or not ob:
         return None
     shared = sorted(set(oa) & set(ob))
@@ -171,23 +176,14 @@ def paired(res: dict, a: str, b: str, size: int, instructions: str | None = None
 def scene_paired(res: dict, policy: str, scene: str) -> dict | None:
     """The exact McNemar test of `policy` on the primary scene against `scene`, at the largest
     size with the first instruction set, on the episodes (task, seed) both ran."""
-    from scipy.stats import binomtest
-
     size, spec = max(res["sizes"]), res["instructions"][0]
     base = next((e for e in res.get("episodes", []) if (e["policy"], e["size"], e["instructions"]) == (policy, size, spec)),
                 None)
     row = next((r for r in res.get("scenes", []) if (r["policy"], r["size"], r["scene"]) == (policy, size, scene)), None)
-    if base is None or row is None or not row["outcomes"]:
+    if base is None or row is None:
         return None
-    oa = {(t, seed): ok for t, seed, ok in base["outcomes"]}
-    ob = {(t, seed): ok for t, seed, ok in row["outcomes"]}
-    shared = sorted(set(oa) & set(ob))
-    if not shared:
-        return None
-    only_a = sum(oa[k] and not ob[k] for k in shared)
-    only_b = sum(ob[k] and not oa[k] for k in shared)
-    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
-    return {"n": len(shared), "only_a": only_a, "only_b": only_b, "p_value": float(f"{p:.3g}")}
+    return mcnemar({(t, seed): ok for t, seed, ok in base["outcomes"]},
+                   {(t, seed): ok for t, seed, ok in row["outcomes"]})
 
 
 def _separated(a: dict, b: dict) -> bool:
