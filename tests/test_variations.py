@@ -265,7 +265,9 @@ def test_experiment_scenes_add_paired_evaluations_and_leave_the_rest_alone():
 
     from robodual.experiment import Plan, parse_config
 
-    plain = Plan(parse_config(tomllib.loads(TINY_TOML))).steps
+    clean = tomllib.loads(TINY_TOML)
+    clean["eval"]["scenes"] = ["clean"]
+    plain = Plan(parse_config(clean)).steps
     raw = tomllib.loads(TINY_TOML)
     raw["eval"]["scenes"] = ["clean", "Distractors, lighting"]
     varied = Plan(parse_config(raw)).steps
