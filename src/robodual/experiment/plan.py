@@ -45,6 +45,14 @@ DONE_MARKER = "done.json"
 STEP_FILE = "step.json"
 
 
+def step_hash(kind: str, values: dict, dep_hashes: dict[str, str]) -> str:
+    """A step's hash: its kind and that kind's format version, the values in effect, and the
+    hashes of the steps it reads, by role."""
+    return hashlib.sha256(json.dumps({
+        "kind": kind, "version": STEP_VERSIONS.get(kind), "values": values, "deps": dict(sorted(dep_hashes.items())),
+    }, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def _what(values: dict) -> dict:
     """`values` without the HOW_TO_RUN fields, as JSON values."""
     return json.loads(json.dumps({k: v for k, v in values.items() if k not in HOW_TO_RUN}, default=str))
@@ -130,10 +138,7 @@ class Step:
             raise ValueError(f"step kind must be one of {sorted(STEP_VERSIONS)}, got {self.kind!r}")
         # the values in effect (the params as written where nothing resolves them): a row that
         # states a default has the hash of one that leaves it unset
-        self.hash = hashlib.sha256(json.dumps({
-            "kind": self.kind, "version": STEP_VERSIONS[self.kind], "values": self.resolved or self.params,
-            "deps": {r: d.hash for r, d in sorted(self.deps.items())},
-        }, sort_keys=True, default=str).encode()).hexdigest()
+        self.hash = step_hash(self.kind, self.resolved or self.params, {r: d.hash for r, d in self.deps.items()})
 
     @property
     def name(self) -> str:

@@ -20,13 +20,12 @@ and storing the new result removes it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
 
 from ..atomic import atomic_directory, atomic_write_json
-from .plan import DONE_MARKER, STEP_FILE, STEP_VERSIONS, Plan, Step, read_done
+from .plan import DONE_MARKER, STEP_FILE, Plan, Step, read_done, step_hash
 
 RESULT = "result.json"
 #: In an experiment directory: the store's results its plan does not use, with the reason.
@@ -45,10 +44,7 @@ def default_store(source: str | None) -> Path | None:
 
 def recorded_hash(entry: dict) -> str:
     """The hash a stored result's recorded values give (`Step.hash`'s recipe)."""
-    return hashlib.sha256(json.dumps({
-        "kind": entry["kind"], "version": STEP_VERSIONS.get(entry["kind"]),
-        "values": entry.get("resolved") or entry["params"], "deps": dict(sorted(entry["deps"].items())),
-    }, sort_keys=True, default=str).encode()).hexdigest()
+    return step_hash(entry["kind"], entry.get("resolved") or entry["params"], entry["deps"])
 
 
 def _training_summaries(step: Step, root: Path) -> dict:
