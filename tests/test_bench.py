@@ -206,8 +206,7 @@ def test_fast_sampling_matches_reference_and_returns_a_normal_tensor(spacing):
     a = sample(model, sched, cond, noise=noise, inference="fast")
     b = sample(model, sched, cond, noise=noise, inference="eager")
     torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
-    assert torch.equal(sample(model, sched, cond, noise=noise, inference="auto"),
-                       sample(model, sched, cond, noise=noise, inference="ort"))  # "auto" runs the graph here
+    assert torch.equal(sample(model, sched, cond, noise=noise, inference="auto"), a)  # "auto" is the fast path here
     c = sample(model, sched, cond, noise=noise, inference="ort")
     torch.testing.assert_close(c, b, rtol=0, atol=1e-4)
     for x in (a, b, c):

@@ -1,5 +1,6 @@
 """The "ort" sampling path (specialist/graph_runtime.py): the same chunks as the module code, one
-graph per input signature, re-exported when the weights change, and "auto" falling back cleanly."""
+graph per input signature, a compiled sampler that never runs weights other than its own, a policy
+that compiles again whenever its weights change, and "auto" falling back cleanly."""
 
 import dataclasses
 import warnings
@@ -30,18 +31,15 @@ def model_of(**kw) -> SpecialistModel:
     return m
 
 
-def sessions(model) -> int:
-    g = model.__dict__.get(graph_runtime._GRAPHS_ATTR)
-    return 0 if g is None else len(g.sessions)
-
-
-def both(model, cond, scale=None, scheduler=None, seed=0):
+def both(model, cond, scale=None, scheduler=None, seed=0, graph=None):
+    """eager and the graph (`graph`'s sessions, else one compiled for this call) on the same noise."""
     sched = scheduler or make_scheduler(model.cfg)
     noise = torch.randn(cond.batch_size, model.cfg.chunk_size, model.cfg.action_dim,
                         generator=torch.Generator().manual_seed(seed))
     ref = sample(model, sched, cond, noise=noise, guidance_scale=scale, inference="eager")
-    got = sample(model, sched, cond, noise=noise, guidance_scale=scale, inference="ort")
-    return ref, got
+    if graph is not None:
+        return ref, graph.sample(cond, noise, guidance_scale=scale)
+    return ref, sample(model, sched, cond, noise=noise, guidance_scale=scale, inference="ort")
 
 
 @pytest.mark.slow
@@ -61,13 +59,14 @@ def test_guidance_interval_is_in_the_graph_and_its_key():
     """A graph guides the steps the config's interval selects, as eager does, and a changed interval
     gets a graph of its own (not the cached one of the old interval)."""
     model = model_of(guidance_interval=(0.0, 1.0))  # every step, the paper's
+    graph = graph_runtime.GraphSampler(model, make_scheduler(model.cfg))
     cond = make_cond(B=2, L=5)
-    ref_all, got_all = both(model, cond, 3.0)
+    ref_all, got_all = both(model, cond, 3.0, graph=graph)
     model.cfg.guidance_interval = (0.75, 1.0)  # the first of [99, 74, 50, 25, 0] only
-    ref, got = both(model, cond, 3.0)
+    ref, got = both(model, cond, 3.0, graph=graph)
     assert (got - ref).abs().max() < TOL_GUIDED
     assert (got - got_all).abs().max() > 1e-3
-    assert sessions(model) == 2
+    assert len(graph.sessions) == 2
 
 
 def test_dual_condition_and_leading_spacing_match_eager():
@@ -86,51 +85,93 @@ def test_dual_condition_and_leading_spacing_match_eager():
 @pytest.mark.slow
 def test_latent_lengths_share_a_padded_graph_and_stay_exact():
     model = model_of()
+    graph = graph_runtime.GraphSampler(model, make_scheduler(model.cfg))
     for L in (3, 5, 8):  # all in the first bucket (8): one export
-        ref, got = both(model, make_cond(B=1, L=L, seed=L), 3.0)
+        ref, got = both(model, make_cond(B=1, L=L, seed=L), 3.0, graph=graph)
         assert (got - ref).abs().max() < TOL_GUIDED, L
-    assert sessions(model) == 1
-    ref, got = both(model, make_cond(B=1, L=9), 3.0)  # the next bucket (16)
+    assert len(graph.sessions) == 1
+    ref, got = both(model, make_cond(B=1, L=9), 3.0, graph=graph)  # the next bucket (16)
     assert (got - ref).abs().max() < TOL_GUIDED
-    assert sessions(model) == 2
+    assert len(graph.sessions) == 2
     assert graph_runtime.latent_bucket(1) == 8 and graph_runtime.latent_bucket(9) == 16
 
 
-@pytest.mark.slow
-def test_changed_weights_are_exported_again():
+def test_a_compiled_sampler_never_runs_weights_other_than_its_own():
+    """Changed weights are refused, never run stale: in place through autograd's view (an optimiser
+    step, load_state_dict) on the next call; through `.data` (diffusers' EMAModel.copy_to, `p.data =`)
+    when a new signature would export from them."""
     model = model_of()
+    graph = graph_runtime.GraphSampler(model, make_scheduler(model.cfg))
     cond = make_cond(B=1, L=5)
-    _, before = both(model, cond, 3.0)
-    with torch.no_grad():  # an optimiser step or load_state_dict modifies parameters in place
+    ref, before = both(model, cond, 1.0, graph=graph)
+    assert (before - ref).abs().max() < TOL
+    with torch.no_grad():
         for p in model.parameters():
             p.mul_(1.1)
-    ref, after = both(model, cond, 3.0)
-    assert (after - before).abs().max() > 1e-2
-    assert (after - ref).abs().max() < TOL_GUIDED
-    model.load_state_dict(model_of().state_dict())
-    ref, got = both(model, cond, 3.0)
-    assert (got - ref).abs().max() < TOL_GUIDED
+    assert graph.stale()
+    with pytest.raises(ValueError, match="changed since this graph sampler was compiled"):
+        both(model, cond, 1.0, graph=graph)
+    graph = graph_runtime.GraphSampler(model, make_scheduler(model.cfg))
+    _, got = both(model, cond, 1.0, graph=graph)
+    for p in model.parameters():  # as EMAModel.copy_to writes: no version counter sees it
+        p.data.copy_(p.data * 0.9)
+    assert not graph.stale()
+    with pytest.raises(ValueError, match="through .data"):
+        both(model, make_cond(B=2, L=5), 1.0, graph=graph)  # a new signature: not exported from other weights
+    # a graph compiled for one call is compiled from the weights as they are: never stale
+    ref, now = both(model, cond, 1.0)
+    assert (now - ref).abs().max() < TOL and (now - got).abs().max() > 1e-3
 
 
-@pytest.mark.slow
-def test_a_model_that_has_sampled_through_ort_can_be_copied_and_pickled():
-    """The sessions stay with their model: `copy.deepcopy` (as export does) and pickling work
-    after an ort call, and the copy starts without sessions."""
+def test_a_policy_compiles_again_whenever_its_weights_change():
+    """SpecialistPolicy's compiled graph follows load_state_dict, optimiser-style in-place changes,
+    set_sampling and recompile() (after a `.data` write); a deep copy of a policy that has sampled
+    through the graph works and compiles its own, and neither the model nor the slot pickles sessions."""
     import copy
     import pickle
 
-    model = model_of()
-    cond = make_cond(B=1, L=5)
-    _, got = both(model, cond, 1.0)
-    assert sessions(model) == 1
-    twin = copy.deepcopy(model)
-    assert sessions(twin) == 0 and sessions(model) == 1
-    _, again = both(twin, cond, 1.0)
-    assert torch.equal(again, got)
-    assert sessions(pickle.loads(pickle.dumps(model))) == 0
+    import numpy as np
+    from test_export import observation, tiny_policy
+
+    def act(policy, seed=0):
+        policy.reset()
+        policy.seed_noise(0)
+        return policy.select_action(observation(np.random.default_rng(seed), policy=policy), "open the drawer")
+
+    def eager(policy):
+        twin = copy.deepcopy(policy)
+        twin.inference = "eager"
+        return act(twin)
+
+    policy = tiny_policy()
+    assert policy.inference == "auto"
+    a = act(policy)
+    assert policy._compiled.graph is not None  # "auto" took the graph
+    np.testing.assert_allclose(a, eager(policy), atol=1e-4)
+    other = tiny_policy(seed=1)
+    policy.load_state_dict(other.state_dict())
+    b = act(policy)
+    assert np.abs(b - a).max() > 1e-3
+    np.testing.assert_allclose(b, eager(policy), atol=1e-4)
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.mul_(0.9)
+    c = act(policy)
+    np.testing.assert_allclose(c, eager(policy), atol=1e-4)
+    for p in policy.model.parameters():
+        p.data.copy_(p.data * 1.1)
+    policy.recompile()
+    np.testing.assert_allclose(act(policy), eager(policy), atol=1e-4)
+    twin = copy.deepcopy(policy)
+    assert twin._compiled.graph is None
+    np.testing.assert_allclose(act(twin), act(policy), atol=1e-6)
+    assert twin._compiled.graph is not None and twin._compiled.graph is not policy._compiled.graph
+    assert pickle.loads(pickle.dumps(policy._compiled)).graph is None
+    assert pickle.loads(pickle.dumps(policy.model)) is not None  # no sessions on the model itself
 
 
 def test_auto_takes_the_graph_on_cpu_float32_and_fast_otherwise():
+    """For a policy's control step (`resolve_inference`); `sample` itself never picks the graph."""
     model = model_of()
     sched = make_scheduler(model.cfg)
     cond = make_cond(B=1, L=5)
@@ -138,9 +179,7 @@ def test_auto_takes_the_graph_on_cpu_float32_and_fast_otherwise():
     assert resolve_inference(model, sched, "fast", cond) == "fast"
     assert resolve_inference(model, sched, "eager", cond) == "eager"
     noise = torch.randn(1, 6, 3)
-    auto = sample(model, sched, cond, noise=noise)
-    ort = sample(model, sched, cond, noise=noise, inference="ort")
-    assert torch.equal(auto, ort)
+    assert torch.equal(sample(model, sched, cond, noise=noise), sample(model, sched, cond, noise=noise, inference="fast"))
     bf16 = dataclasses.replace(cond, proprio=cond.proprio.bfloat16())
     assert resolve_inference(model, sched, "auto", bf16) == "fast"
     with pytest.raises(ValueError, match="float32"):
@@ -156,9 +195,11 @@ def test_hf_sensor_is_refused_with_the_reason():
 
 
 def test_a_failed_export_falls_back_to_fast_once(monkeypatch):
-    model = model_of()
-    sched = make_scheduler(model.cfg)
-    cond = make_cond(B=1, L=5)
+    """A policy whose graph cannot be built samples the fast path, warning once and exporting once
+    for its weights; explicit "ort" raises; new weights try the graph again."""
+    import numpy as np
+    from test_export import observation, tiny_policy
+
     calls = []
 
     def broken(*a, **k):
@@ -166,21 +207,32 @@ def test_a_failed_export_falls_back_to_fast_once(monkeypatch):
         raise ValueError("torch.onnx (torchscript) failed: unsupported operator")
 
     monkeypatch.setattr(graph_runtime, "export_onnx", broken)
-    noise = torch.randn(1, 6, 3)
-    fast = sample(model, sched, cond, noise=noise, inference="fast")
+    monkeypatch.setenv("ROBODUAL_GRAPH_CACHE", "off")
+    policy = tiny_policy()
+
+    def act(p):
+        p.reset()
+        p.seed_noise(0)
+        return p.select_action(observation(np.random.default_rng(0), policy=p), "open the drawer")
+
+    fast = tiny_policy()
+    fast.inference = "fast"
     with pytest.warns(UserWarning, match="could not be built"):
-        got = sample(model, sched, cond, noise=noise)
-    assert torch.equal(got, fast)
+        got = act(policy)
+    np.testing.assert_array_equal(got, act(fast))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert torch.equal(sample(model, sched, cond, noise=noise), fast)  # no second export, no warning
+        np.testing.assert_array_equal(act(policy), got)  # no second export, no warning
     assert len(calls) == 1
-    assert resolve_inference(model, sched, "auto", cond) == "fast"
+    policy.inference = "ort"
     with pytest.raises(ValueError, match="unsupported operator"):
-        sample(model, sched, cond, noise=noise, inference="ort")
+        act(policy)
+    policy.inference = "auto"
     with torch.no_grad():  # new weights: the graph is tried again
-        next(model.parameters()).add_(0.01)
-    assert resolve_inference(model, sched, "auto", cond) == "ort"
+        next(policy.model.parameters()).add_(0.01)
+    with pytest.warns(UserWarning, match="could not be built"):
+        act(policy)
+    assert len(calls) == 3
 
 
 def test_missing_onnxruntime_means_fast(monkeypatch):

@@ -87,6 +87,11 @@ class TextEmbedder:
         self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
         self._lock = threading.Lock()
 
+    # A frozen encoder with a thread-safe cache: a copied policy shares it rather than copying
+    # the model (and the lock, which cannot be copied).
+    def __deepcopy__(self, memo) -> "TextEmbedder":
+        return self
+
     def clear_cache(self) -> None:
         with self._lock:
             self._cache.clear()

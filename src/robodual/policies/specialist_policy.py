@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +22,8 @@ from ..data.stats import NormStats
 from ..records import GeneralistOutput, SpecialistCondition
 from ..specialist.aggregation import TemporalAggregator
 from ..specialist.configuration import SpecialistConfig
-from ..specialist.diffusion import INFERENCE_MODES, make_scheduler, sample, training_loss
+from ..specialist.diffusion import INFERENCE_MODES, make_scheduler, resolve_inference, sample, training_loss
+from ..specialist.graph_runtime import GraphSampler, weights_version
 from ..specialist.modeling import SpecialistModel
 from ..specialist.sampling import SamplingOptions
 from .conditioning import shifted_window
@@ -145,6 +147,22 @@ class BoundSpecialist:
         return self.policy.select_actions([obs], [instruction], [self.control_state], [generalist], [age])[0]
 
 
+class _Compiled:
+    """A policy's compiled graph (`GraphSampler`) and why building one failed, if it did (with the
+    weights' version it failed for). Empty in a copy or a pickle: ONNX Runtime sessions cannot be
+    copied, and a copy's weights may change apart from the original's."""
+
+    def __init__(self):
+        self.graph: GraphSampler | None = None
+        self.failure: tuple[tuple, str] | None = None
+
+    def __deepcopy__(self, memo) -> "_Compiled":
+        return _Compiled()
+
+    def __reduce__(self):
+        return (_Compiled, ())
+
+
 #: normalisation-stats key of the generalist's action space (its bins live in [-1, 1] of these).
 GENERALIST_ACTION_STATS = "generalist.action"
 
@@ -153,9 +171,14 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
     """config + normalisation stats (feature key -> NormStats) + the DiT.
 
     inference: how sampling runs ("auto": on a CPU the control step as one ONNX graph in ONNX
-    Runtime (`specialist.graph_runtime`), else the fast path of `specialist.inference` when it
-    covers the model and scheduler, else the plain module code; "ort"; "fast"; "eager": always
-    the plain code). See `specialist.diffusion.sample`.
+    Runtime, else the fast path of `specialist.inference` when it covers the model and scheduler,
+    else the plain module code; "ort"; "fast"; "eager": always the plain code). See
+    `specialist.diffusion.sample`.
+
+    The graph is a `GraphSampler` this policy compiles from its weights on first use. It is
+    compiled again after `load_state_dict`, `set_sampling`, `to()` / dtype changes and any
+    optimiser step or in-place change of a parameter; after writing weights through `.data`
+    (which nothing can see), call `recompile()`. A copy or a pickle of the policy compiles its own.
     """
 
     policy_types = ("specialist", "dual")
@@ -170,6 +193,7 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         self.config = config
         self.stats = stats
         self.model = SpecialistModel(config.specialist)
+        self._compiled = _Compiled()
         self.set_sampling(SamplingOptions(inference=inference))
         self._text: TextEmbedder | None = None
         self.control_state = self.new_state()  # what select_action acts on (one environment)
@@ -227,6 +251,45 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
         self.sampling = options
         self.model.cfg = cfg
         self.scheduler = make_scheduler(cfg)
+        self.recompile()
+
+    # --- the compiled graph -------------------------------------------------------------------
+    def recompile(self) -> None:
+        """Drop the compiled graph; the next control step compiles it from the current weights."""
+        self._compiled = _Compiled()
+
+    def load_state_dict(self, *args, **kwargs):
+        out = super().load_state_dict(*args, **kwargs)
+        self.recompile()
+        return out
+
+    def _apply(self, fn, *args, **kwargs):  # .to(), .float(), .cuda(), ...
+        out = super()._apply(fn, *args, **kwargs)
+        if "_compiled" in self.__dict__:
+            self.recompile()
+        return out
+
+    def _graph_sample(self, cond: SpecialistCondition, generator, noise) -> torch.Tensor | None:
+        """The chunk through the compiled graph, or None when this call takes another path."""
+        if resolve_inference(self.model, self.scheduler, self.inference, cond) != "ort":
+            return None
+        c = self._compiled
+        if c.failure is not None and c.failure[0] == weights_version(self.model):
+            return None  # the graph could not be built for these weights: the fast path, warned once
+        try:
+            if c.graph is None or c.graph.stale():
+                c.graph = GraphSampler(self.model, self.scheduler)
+            cfg = self.model.cfg
+            x = noise if noise is not None else torch.randn(
+                cond.batch_size, cfg.chunk_size, cfg.action_dim, generator=generator, device=cond.proprio.device)
+            return c.graph.sample(cond, x)
+        except ValueError as e:
+            if self.inference == "ort":
+                raise
+            c.graph, c.failure = None, (weights_version(self.model), str(e))
+            warnings.warn(f"specialist sampling runs specialist/inference.py's fast path: the ONNX graph could "
+                          f"not be built ({e}). Pass inference='fast' to choose it explicitly.", stacklevel=3)
+            return None
 
     @property
     def inference(self) -> str:
@@ -330,7 +393,10 @@ class SpecialistPolicy(PreTrainedPolicy, nn.Module):
     def predict_chunk(self, cond: SpecialistCondition, generator: torch.Generator | None = None,
                       noise: torch.Tensor | None = None) -> torch.Tensor:
         """Un-normalised action chunk (B, k_s, A); `noise`: the initial sample (B, k_s, A)."""
-        x = sample(self.model, self.scheduler, cond, generator=generator, inference=self.inference, noise=noise)
+        x = self._graph_sample(cond, generator, noise)
+        if x is None:
+            inference = "auto" if self.inference == "ort" else self.inference
+            x = sample(self.model, self.scheduler, cond, generator=generator, inference=inference, noise=noise)
         return self.stats[self.config.action_key].unnormalize(x.float())
 
     @torch.no_grad()

@@ -9,11 +9,12 @@ through `prediction_type`.
 
 `sample(..., inference=...)` picks how a control step runs: "eager" is the plain module code of
 `modeling.py` and the scheduler's own `step`; "fast" is `specialist/inference.py` (same function,
-fewer ops; DDIM only) and raises when that does not cover the model or scheduler; "ort" is the
-fast path traced into one ONNX graph and run by ONNX Runtime (`specialist/graph_runtime.py`; CPU,
-float32, needs onnxruntime) and raises when it cannot run; "auto" (the default) is "ort" where it
-can run, else "fast" where covered, else "eager" with a one-time warning saying why (a graph that
-fails to build falls back to "fast" with a one-time warning too).
+fewer ops; DDIM only) and raises when that does not cover the model or scheduler; "auto" (the
+default) is "fast" where covered, else "eager" with a one-time warning saying why; "ort" compiles
+the fast path into one ONNX graph for this call (`specialist/graph_runtime.GraphSampler`; CPU,
+float32, needs onnxruntime) and raises when it cannot run. Repeated graph calls go through a
+`GraphSampler` held by its owner: `SpecialistPolicy` compiles one and, with "auto", prefers it
+on a CPU (`resolve_inference` says which path a call takes).
 """
 
 from __future__ import annotations
@@ -194,11 +195,12 @@ def graph_reason(model: SpecialistModel, scheduler, cond: SpecialistCondition) -
         return f"the condition is {cond.proprio.dtype}; the graph takes float32"
     if next(model.parameters()).device.type != "cpu":
         return "the model is not on the CPU"
-    return _graph.graph_refusal(model, scheduler) or _graph.failure(model)
+    return _graph.graph_refusal(model, scheduler)
 
 
 def resolve_inference(model: SpecialistModel, scheduler, inference: str, cond: SpecialistCondition) -> str:
-    """The path `sample` takes for this call: "ort", "fast" or "eager" (see the module doc)."""
+    """The path a policy's control step takes for this call: "ort" (its compiled graph), "fast" or
+    "eager"; "auto" prefers the graph where it can run (see the module doc)."""
     if inference == "ort":
         reason = graph_reason(model, scheduler, cond)
         if reason is not None:
@@ -285,27 +287,21 @@ def sample(
     The condition is encoded once (sensor tokens and the cross-attention keys/values are shared
     by every denoising step); with guidance both branches run as one batch of 2B on the guided
     steps (`guidance_interval`), the conditional B rows alone on the others.
-    inference: "auto" (default) | "fast" | "eager" | "ort", see the module doc and
-    `resolve_inference`.
+    inference: "auto" (default: "fast" where covered, else "eager") | "fast" | "eager" | "ort" (a
+    graph compiled for this call), see the module doc.
     noise: the initial sample (default: drawn from `generator`); schedulers whose initial noise
     is not unit-variance (Euler) scale it by their `init_noise_sigma`.
     """
     cfg = model.cfg
-    path = resolve_inference(model, scheduler, inference, cond)
-    if path == "ort":
+    if inference == "ort":
+        reason = graph_reason(model, scheduler, cond)
+        if reason is not None:
+            raise ValueError(f"inference='ort' cannot run: {reason}. Use inference='fast' or 'auto'.")
         x = noise if noise is not None else torch.randn(
             cond.batch_size, cfg.chunk_size, cfg.action_dim, generator=generator, device=cond.proprio.device)
-        scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-        try:
-            return _graph.sample_graph(model, scheduler, cond, x, guidance_scale=scale,
-                                       num_inference_steps=num_inference_steps or cfg.num_inference_steps)
-        except ValueError as e:
-            if inference == "ort":
-                raise
-            _graph.remember_failure(model, str(e))
-            warnings.warn(f"specialist sampling runs specialist/inference.py's fast path: the ONNX graph "
-                          f"could not be built ({e}). Pass inference='fast' to choose it explicitly.", stacklevel=2)
-            path = "fast"
+        return _graph.GraphSampler(model, scheduler).sample(cond, x, guidance_scale=guidance_scale,
+                                                             num_inference_steps=num_inference_steps)
+    path = "fast" if use_fast_path(model, scheduler, inference) else "eager"
     fast = path == "fast"
     with torch.inference_mode():
         enc, use_cfg = encode_branches(model, cond, guidance_scale, fast)

@@ -6,17 +6,16 @@ step with classifier-free guidance, computed by specialist/inference.py's fast p
 runtime runs it with fewer and fused kernels and no Python between ops, which at batch 1 is most
 of a control step's time on a CPU (`bench specialist --inference ort` against `fast`).
 
-`sample_graph` (what `sample(..., inference="ort")` calls, and "auto" on a CPU when
-onnxruntime is installed) exports the graph on first use and keeps an ONNX Runtime session per
-input signature on the model object:
+`GraphSampler` is that graph compiled from one model's weights: what a `SpecialistPolicy` samples
+with on a CPU ("auto" or "ort"; the policy compiles it on first use and again whenever its
+weights change through it) and what `sample(..., inference="ort")` builds for one call. It
+exports the graph per input signature on first use and keeps an ONNX Runtime session for each:
 
 * the signature is the batch size, each input's shape, the guidance scale and interval, the scheduler's
   config and step count and the torch thread count; latent sequences are padded with masked
   tokens to the next power of two (>= 8), so instructions of different lengths share a graph;
-* every session remembers the weights it was exported from (each parameter's and buffer's
-  identity and in-place version counter): after an optimiser step or `load_state_dict` the next
-  call exports again, so a graph never runs stale weights;
-* models in training mode (dropout active) and anything `graph_refusal` names run the fast path;
+* a sampler runs the weights it was compiled from and refuses to run once they changed (see
+  `GraphSampler`): it is never found by a model's identity, so no call meets a stale graph;
 * the exported file is kept on disk (`graph_cache_dir()`, at most `MAX_CACHED_GRAPHS` files),
   named by a hash of the weights' bytes, the signature and the torch and robodual versions, so
   a process that loads the same checkpoint again (an evaluation, a restarted server) skips the
@@ -66,18 +65,14 @@ def graph_cache_dir() -> Path | None:
     return Path("~/.cache/robodual/graphs").expanduser()
 
 
-def graph_digest(model: nn.Module, key: tuple) -> str:
-    """A hash of everything an exported graph depends on: every parameter's and buffer's bytes
-    (with its name, dtype and shape), the signature `key` (less the thread count, which is the
-    session's, not the graph's) and the torch and robodual versions."""
+def graph_digest(weights: str, key: tuple) -> str:
+    """A hash of everything an exported graph depends on: the weights' digest (`weights_digest`),
+    the signature `key` (less the thread count, which is the session's, not the graph's) and the
+    torch and robodual versions."""
     from .. import __version__
 
-    h = hashlib.sha256(f"robodual-graph-v1 {torch.__version__} {__version__} {key[:-1]!r}".encode())
-    for name, t in (*model.named_parameters(), *model.named_buffers()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
-        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
+    return hashlib.sha256(f"robodual-graph-v2 {torch.__version__} {__version__} {weights} {key[:-1]!r}".encode()
+                          ).hexdigest()
 
 
 def _cached_export(step: nn.Module, args: tuple, digest: str, directory: Path | None):
@@ -242,10 +237,21 @@ def new_session(path: str | Path, threads: int | None = None):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-# --- the "ort" path of sample -----------------------------------------------------------------
+# --- the compiled sampler ---------------------------------------------------------------------
 def weights_version(model: nn.Module) -> tuple:
-    """Changes whenever a parameter or buffer is replaced or modified in place."""
+    """Changes whenever a parameter or buffer is replaced or modified in place through autograd's
+    view of it (an optimiser step, `load_state_dict`); writes through `.data` do not change it."""
     return tuple((id(t), t._version) for t in (*model.parameters(), *model.buffers()))
+
+
+def weights_digest(model: nn.Module) -> str:
+    """A hash of every parameter's and buffer's bytes (with its name, dtype and shape)."""
+    h = hashlib.sha256(b"robodual-weights-v1")
+    for name, t in (*model.named_parameters(), *model.named_buffers()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def latent_bucket(n: int) -> int:
@@ -285,98 +291,107 @@ def _feeds(model: nn.Module, cond: SpecialistCondition, x: torch.Tensor) -> tupl
 
 
 def _scheduler_key(scheduler) -> str:
-    return json.dumps({k: v for k, v in dict(scheduler.config).items() if not k.startswith("_")},
-                      sort_keys=True, default=str)
+    """The scheduler's class and config: what decides the graph's step coefficients."""
+    cls = type(scheduler)
+    return f"{cls.__module__}.{cls.__qualname__} " + json.dumps(
+        {k: v for k, v in dict(scheduler.config).items() if not k.startswith("_")}, sort_keys=True, default=str)
 
 
-class _Graphs:
-    """The sessions of one model, least recently used first."""
+class GraphSampler:
+    """The control step of one model, compiled from its weights as they are when this is made,
+    run by ONNX Runtime: one session per input signature, least recently used dropped first.
 
-    def __init__(self):
+    Every session runs the weights the sampler was compiled from, and nothing else:
+
+    * making it hashes the weights' bytes (`weights_digest`); a later export for a new signature
+      checks that hash first and refuses (ValueError) if the weights changed, so two signatures
+      never run two different sets of weights;
+    * `stale()` says whether a parameter or buffer was replaced or modified in place since (an
+      optimiser step, `load_state_dict`); `sample` refuses a stale sampler.
+
+    Its owner compiles a new one when it changes the weights: `SpecialistPolicy` does on
+    `load_state_dict`, `set_sampling`, `to()` and `recompile()` (the last after writing weights
+    through `.data`, which no version counter sees), and whenever `stale()`. A copy or a pickle of
+    a sampler is an empty one for the same model, whose sessions are exported again (ONNX
+    Runtime sessions and locks cannot be copied).
+
+    Raises ValueError at construction when the model has no graph (`graph_refusal`).
+    """
+
+    def __init__(self, model: nn.Module, scheduler):
+        reason = graph_refusal(model, scheduler)
+        if reason is not None:
+            raise ValueError(reason)
+        if not onnxruntime_available():
+            raise ValueError("onnxruntime is not installed (pip install onnxruntime)")
+        self.model, self.scheduler = model, scheduler
+        self.digest = weights_digest(model)
+        self.version = weights_version(model)
         self.lock = threading.Lock()
         self.sessions: OrderedDict[tuple, Any] = OrderedDict()
-        self.version: tuple | None = None
-        self.failed: str | None = None  # why building a graph failed for these weights
 
-    # Sessions belong to one model object: a copy or a pickle of the model starts without any
-    # (a lock and ONNX Runtime sessions cannot be copied, and the copy's weights may change apart)
-    def __deepcopy__(self, memo) -> "_Graphs":
-        return _Graphs()
+    def __deepcopy__(self, memo) -> "GraphSampler":
+        import copy
+
+        return GraphSampler(copy.deepcopy(self.model, memo), copy.deepcopy(self.scheduler, memo))
 
     def __reduce__(self):
-        return (_Graphs, ())
+        return (GraphSampler, (self.model, self.scheduler))
 
+    def stale(self) -> bool:
+        """Whether a parameter or buffer changed (through autograd's view) since compiling."""
+        return weights_version(self.model) != self.version
 
-_GRAPHS_ATTR = "_robodual_graphs"
+    def sample(self, cond: SpecialistCondition, x: torch.Tensor, *, guidance_scale: float | None = None,
+               num_inference_steps: int | None = None) -> torch.Tensor:
+        """The normalised chunk (B, k_s, A) from initial noise `x`.
 
+        Raises ValueError when the graph cannot be built or run for this call (the caller decides
+        whether to fall back), and when the weights changed since compiling.
+        """
+        if self.stale():
+            raise ValueError("the specialist's weights changed since this graph sampler was compiled; "
+                             "compile a new one")
+        model, cfg = self.model, self.model.cfg
+        scale = float(cfg.guidance_scale if guidance_scale is None else guidance_scale)
+        steps = int(num_inference_steps or cfg.num_inference_steps)
+        flags, inputs = _feeds(model, cond, x)
+        threads = torch.get_num_threads()
+        key = (tuple((tuple(t.shape), str(t.dtype)) for t in inputs), flags["latents"], flags["generalist_actions"],
+               scale, tuple(cfg.guidance_interval), steps, _scheduler_key(self.scheduler), threads)
+        with self.lock:
+            sess = self.sessions.get(key)
+            if sess is None:
+                sess = self._session(key, flags, inputs, scale, steps, threads)
+                self.sessions[key] = sess
+                while len(self.sessions) > MAX_SESSIONS:
+                    self.sessions.popitem(last=False)
+            else:
+                self.sessions.move_to_end(key)
+        sess, names = sess
+        wanted = {i.name for i in sess.get_inputs()}  # the tracer drops inputs the graph does not read
+        feed = {n: t.detach().cpu().numpy() for n, t in zip(names, inputs) if n in wanted}
+        out = sess.run(["actions"], feed)[0]
+        return torch.from_numpy(out).to(x.dtype)
 
-def _graphs(model: nn.Module) -> _Graphs:
-    g = model.__dict__.get(_GRAPHS_ATTR)
-    if g is None:
-        g = _Graphs()
-        model.__dict__[_GRAPHS_ATTR] = g  # not a submodule or buffer: state_dict and deepcopy ignore it
-    return g
-
-
-def failure(model: nn.Module) -> str | None:
-    """Why building a graph for the model's current weights failed (None: it has not)."""
-    g = model.__dict__.get(_GRAPHS_ATTR)
-    if g is None or g.failed is None:
-        return None
-    return g.failed if g.version == weights_version(model) else None
-
-
-def remember_failure(model: nn.Module, reason: str) -> None:
-    """Keep "auto" from re-exporting on every call after a failed export (until the weights change)."""
-    g = _graphs(model)
-    with g.lock:
-        g.version, g.failed = weights_version(model), reason
-        g.sessions.clear()
-
-
-def sample_graph(model: nn.Module, scheduler, cond: SpecialistCondition, x: torch.Tensor, *,
-                 guidance_scale: float, num_inference_steps: int) -> torch.Tensor:
-    """The normalised chunk (B, k_s, A) from initial noise `x`, through ONNX Runtime.
-
-    Raises ValueError when the graph cannot be built (the caller decides whether to fall back).
-    """
-    cfg = model.cfg
-    flags, inputs = _feeds(model, cond, x)
-    threads = torch.get_num_threads()
-    key = (tuple((tuple(t.shape), str(t.dtype)) for t in inputs), flags["latents"], flags["generalist_actions"],
-           float(guidance_scale), tuple(cfg.guidance_interval), int(num_inference_steps), _scheduler_key(scheduler),
-           threads)
-    graphs = _graphs(model)
-    version = weights_version(model)
-    with graphs.lock:
-        if graphs.version != version:
-            graphs.sessions.clear()
-            graphs.version, graphs.failed = version, None
-        sess = graphs.sessions.get(key)
-        if sess is None:
-            step = ControlStep(model, cfg, scheduler, latents=flags["latents"],
-                               generalist_actions=flags["generalist_actions"],
-                               guidance_scale=guidance_scale, num_inference_steps=num_inference_steps)
-            # (not .eval(): that would switch the caller's model; the exporter traces in eval mode
-            # and restores the mode, and `graph_refusal` has ruled out active dropout)
-            args = tuple(t.detach() for t in inputs)
-            path, scratch = _cached_export(step, args, graph_digest(model, key), graph_cache_dir())
-            try:
-                sess = (new_session(path, threads), step.input_names)
-            except Exception as e:  # onnxruntime's own errors are not ValueErrors
-                path.unlink(missing_ok=True)  # a damaged cached file is exported again next time
-                raise ValueError(f"onnxruntime could not load the graph: {type(e).__name__}: {e}") from e
-            finally:
-                if scratch is not None:
-                    shutil.rmtree(scratch, ignore_errors=True)
-            _log.info("specialist graph exported for inputs %s", [tuple(t.shape) for t in inputs])
-            graphs.sessions[key] = sess
-            while len(graphs.sessions) > MAX_SESSIONS:
-                graphs.sessions.popitem(last=False)
-        else:
-            graphs.sessions.move_to_end(key)
-    sess, names = sess
-    wanted = {i.name for i in sess.get_inputs()}  # the tracer drops inputs the graph does not read
-    feed = {n: t.detach().cpu().numpy() for n, t in zip(names, inputs) if n in wanted}
-    out = sess.run(["actions"], feed)[0]
-    return torch.from_numpy(out).to(x.dtype)
+    def _session(self, key: tuple, flags: dict, inputs: list[torch.Tensor], scale: float, steps: int, threads: int):
+        if weights_digest(self.model) != self.digest:
+            raise ValueError("the specialist's weights were written (through .data) since this graph sampler was "
+                             "compiled; compile a new one")
+        step = ControlStep(self.model, self.model.cfg, self.scheduler, latents=flags["latents"],
+                           generalist_actions=flags["generalist_actions"], guidance_scale=scale,
+                           num_inference_steps=steps)
+        # (not .eval(): that would switch the caller's model; the exporter traces in eval mode and
+        # restores the mode, and `graph_refusal` has ruled out active dropout)
+        args = tuple(t.detach() for t in inputs)
+        path, scratch = _cached_export(step, args, graph_digest(self.digest, key), graph_cache_dir())
+        try:
+            sess = (new_session(path, threads), step.input_names)
+        except Exception as e:  # onnxruntime's own errors are not ValueErrors
+            path.unlink(missing_ok=True)  # a damaged cached file is exported again next time
+            raise ValueError(f"onnxruntime could not load the graph: {type(e).__name__}: {e}") from e
+        finally:
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
+        _log.info("specialist graph exported for inputs %s", [tuple(t.shape) for t in inputs])
+        return sess

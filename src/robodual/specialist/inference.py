@@ -62,9 +62,11 @@ def _hooked(*modules: nn.Module) -> nn.Module | None:
 
 
 def _scheduler_reason(scheduler) -> str | None:
-    if type(scheduler) is not DDIMScheduler:
+    # DDIMSteps reproduces DDIMScheduler.step from `previous_timestep`, which a subclass may change
+    if not isinstance(scheduler, DDIMScheduler) or type(scheduler).step is not DDIMScheduler.step:
         return (f"the scheduler is {type(scheduler).__module__}.{type(scheduler).__name__}; the fast path covers "
-                "only robodual.specialist.schedulers.DDIMScheduler (noise_scheduler_type 'DDIM')")
+                "only robodual.specialist.schedulers.DDIMScheduler (noise_scheduler_type 'DDIM') and subclasses "
+                "that keep its step")
     c = scheduler.config
     if c.thresholding:
         return "the DDIM scheduler uses dynamic thresholding, which the fast path does not reproduce"
