@@ -67,10 +67,11 @@ def tiny(tmp_path_factory):
      "policy 'generalist': train config: chunk_size must be unset with init_from"),  # fine-tuning keeps the pretrained config
     (lambda r: r.update(pretrain={"tasks": [], "episodes": 1}), "pretrain.tasks must be a non-empty list"),
     (lambda r: r["policy"][0].update(timestep_spacing="first"), "policy 'specialist': timestep_spacing must be one of"),
-    (lambda r: r["policy"][1].update(timestep_spacing="leading"), "policy 'generalist': timestep_spacing must be one of"),
+    (lambda r: r["policy"][1].update(timestep_spacing="leading"), "policy 'generalist': timestep_spacing must be absent"),
     (lambda r: r["policy"][0].update(guidance_interval=[0.9, 0.1]), "policy 'specialist': guidance_interval must be "
-     "[low, high] with 0 <= low <= high <= 1"),
-    (lambda r: r["policy"][1].update(guidance_interval=[0.9, 1.0]), "policy 'generalist': guidance_interval must be"),
+     "two numbers low, high with 0 <= low <= high <= 1"),
+    (lambda r: r["policy"][0].update(guidance_scale=-1), "policy 'specialist': guidance_scale must be a finite number >= 0"),
+    (lambda r: r["policy"][1].update(guidance_interval=[0.9, 1.0]), "policy 'generalist': guidance_interval must be absent"),
     (lambda r: r["policy"][0].update(staleness_limit=4), "policy 'specialist': staleness_limit must be an integer > 0 "
      "ticks, for a dual policy"),
     (lambda r: r["policy"][0]["train"].update(latency_pairing="t"), "latency_pairing must be specialist or generalist"),

@@ -49,6 +49,80 @@ def _params(module) -> int:
     return int(sum(p.numel() for p in module.parameters()))
 
 
+def _generalist_source(generalist: str | None, threads: int):
+    """The worker's spec and a builder of the same generalist in this process (`chunk_size`
+    overrides decode fewer steps of the same weights)."""
+    if generalist:
+        from ..policies.generalist_policy import load_generalist
+        from ..policies.pretrained import resolve_policy_dir
+
+        gpath = str(resolve_policy_dir(generalist))
+        spec = WorkerSpec("robodual.policies.generalist_policy:load_generalist", {"path": gpath}, threads=threads)
+
+        def build(**overrides):
+            g = load_generalist(gpath)
+            if overrides:
+                g.config.chunk_size = overrides["chunk_size"]
+            return g
+    else:
+        spec = WorkerSpec("robodual.evaluation.timing_generalist:timing_generalist", {"image_key": IMAGE_KEY},
+                          threads=threads)
+
+        def build(**overrides):
+            return timing_generalist(image_key=IMAGE_KEY, **overrides)
+    return spec, build
+
+
+def _specialist_alone(specialist, worker: ProcessWorker, obs: dict, instruction: str, k_g: int) -> list[float]:
+    """Milliseconds per control step of the specialist alone (all threads), conditioned on a real
+    generalist-shaped output (the first call also warms the worker up)."""
+    worker.wait_ready(900)
+    first = worker.wait(obs, instruction, 0, 900)
+    alone = []
+    for i in range(25):
+        t0 = time.perf_counter()
+        specialist.select_action(obs, instruction, generalist=first.output, age=i % k_g)
+        alone.append((time.perf_counter() - t0) * 1e3)
+    return alone[5:]
+
+
+def _free_running(specialist, worker: ProcessWorker, obs: dict, instruction: str, k_g: int, image_key: str,
+                  seconds: float) -> tuple[list, dict, float]:
+    """The dual system free-running for `seconds`, the generalist decoding beside it: the tick
+    records, the runtime's summary and the seconds it ran."""
+    runtime = DualRuntime(specialist, worker, k_g=k_g, image_keys=[image_key], staleness_limit=10**9)
+    runtime.step(obs, instruction)  # tick 0 waits for a fresh output
+    runtime.records.clear()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        runtime.step(obs, instruction)
+    return runtime.records, runtime.summary(), time.perf_counter() - t0
+
+
+def _generalist_alone_hz(build, obs: dict, image_key: str, instruction: str, steps: int) -> dict:
+    """The same generalist alone, one call per control step: decoding one action, and a chunk."""
+    images = {image_key: torch.as_tensor(obs[image_key])[None]}
+
+    def steps_per_s(g) -> tuple[float, list[float]]:
+        g.generate(images, [instruction])  # warm-up
+        times = []
+        for _ in range(steps):
+            t = time.perf_counter()
+            g.generate(images, [instruction])
+            times.append(time.perf_counter() - t)
+        return 1.0 / float(np.mean(times)), [round(x * 1e3, 1) for x in times]
+
+    out = {}
+    with torch.inference_mode():
+        for name, overrides in (("one", {"chunk_size": 1}), ("chunk", {})):
+            g = build(**overrides)
+            g.eval()
+            g.warmup()
+            out[name] = steps_per_s(g)
+            del g
+    return out
+
+
 def bench_dual(
     *,
     generalist: str | None = None,
@@ -62,25 +136,7 @@ def bench_dual(
 ) -> dict:
     threads_alone = threads_alone or generalist_threads + specialist_threads
     old_threads = torch.get_num_threads()
-    if generalist:
-        from ..policies.pretrained import resolve_policy_dir
-
-        gpath = str(resolve_policy_dir(generalist))
-        spec = WorkerSpec("robodual.policies.generalist_policy:load_generalist", {"path": gpath}, threads=generalist_threads)
-        from ..policies.generalist_policy import load_generalist
-
-        def build(**overrides):
-            g = load_generalist(gpath)
-            if overrides:
-                g.config.chunk_size = overrides["chunk_size"]  # decode fewer steps (same weights)
-            return g
-    else:
-        spec = WorkerSpec("robodual.evaluation.timing_generalist:timing_generalist", {"image_key": IMAGE_KEY},
-                          threads=generalist_threads)
-
-        def build(**overrides):
-            return timing_generalist(image_key=IMAGE_KEY, **overrides)
-
+    spec, build = _generalist_source(generalist, generalist_threads)
     worker = ProcessWorker(spec, hang_timeout_s=600)
     try:
         # The generalist's config: read it from a copy built here (cheap next to the worker's start).
@@ -95,56 +151,15 @@ def bench_dual(
         obs = {image_key: rng.integers(0, 256, (gsize, gsize, 3), dtype=np.uint8),
                STATE_KEY: rng.normal(size=PROPRIO_DIM).astype(np.float32)}
         specialist = _specialist(specialist_preset, action_dim, latent_dim, image_key)
-
-        # 1. the specialist alone, all threads, conditioned on a real generalist-shaped output
-        worker.wait_ready(900)
-        first = worker.wait(obs, instruction, 0, 900)  # also warms the worker up
-        alone = []
-        for i in range(25):
-            t0 = time.perf_counter()
-            specialist.select_action(obs, instruction, generalist=first.output, age=i % k_g)
-            alone.append((time.perf_counter() - t0) * 1e3)
-        alone = alone[5:]
-
-        # 2. the dual system, free-running, with the generalist decoding beside it
-        torch.set_num_threads(specialist_threads)
-        runtime = DualRuntime(specialist, worker, k_g=k_g, image_keys=[image_key], staleness_limit=10**9)
-        runtime.step(obs, instruction)  # tick 0 waits for a fresh output
-        runtime.records.clear()
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            runtime.step(obs, instruction)
-        dual_s = time.perf_counter() - t0
-        recs = runtime.records
-        summary = runtime.summary()
+        alone = _specialist_alone(specialist, worker, obs, instruction, k_g)  # 1. all threads
+        torch.set_num_threads(specialist_threads)  # 2. the dual system
+        recs, summary, dual_s = _free_running(specialist, worker, obs, instruction, k_g, image_key, seconds)
         outputs_used = len({r.generalist_tick for r in recs})
     finally:
         worker.close()
-
-    # 3. the same generalist alone, all threads, one call per control step
-    torch.set_num_threads(threads_alone)
-    images = {image_key: torch.as_tensor(obs[image_key])[None]}
-
-    def steps_per_s(g) -> tuple[float, list[float]]:
-        g.generate(images, [instruction])  # warm-up
-        times = []
-        for _ in range(generalist_only_steps):
-            t = time.perf_counter()
-            g.generate(images, [instruction])
-            times.append(time.perf_counter() - t)
-        return 1.0 / float(np.mean(times)), [round(x * 1e3, 1) for x in times]
-
-    with torch.inference_mode():
-        g1 = build(chunk_size=1)
-        g1.eval()
-        g1.warmup()
-        one_hz, one_ms = steps_per_s(g1)
-        del g1
-        gk = build()
-        gk.eval()
-        gk.warmup()
-        chunk_hz, chunk_ms = steps_per_s(gk)
-        del gk
+    torch.set_num_threads(threads_alone)  # 3. the generalist alone
+    hz = _generalist_alone_hz(build, obs, image_key, instruction, generalist_only_steps)
+    (one_hz, one_ms), (chunk_hz, chunk_ms) = hz["one"], hz["chunk"]
     torch.set_num_threads(old_threads)
 
     control_hz = len(recs) / dual_s

@@ -27,6 +27,10 @@ POLICY_KINDS = ("specialist", "generalist", "dual")
 RESERVED_TRAIN_KEYS = ("dataset", "out", "generalist", "cache", "device", "threads")
 
 
+#: PolicySpec's fields that are sampling options (`specialist.sampling.SamplingOptions`).
+SAMPLING_FIELDS = ("guidance_scale", "guidance_interval", "timestep_spacing")
+
+
 def _fail(where: str, name: str, expected: str, value: Any) -> None:
     raise ValueError(f"experiment config: {where}{name} must be {expected}, got {value!r}")
 
@@ -350,6 +354,16 @@ class PolicySpec:
     train: dict = field(default_factory=dict)
     pretrain: dict | None = None
 
+    @property
+    def sampling(self):
+        """The evaluation's sampling options (`specialist.sampling.SamplingOptions`; None fields:
+        the checkpoint's)."""
+        from ..specialist.sampling import SamplingOptions
+
+        gi = self.guidance_interval
+        return SamplingOptions(guidance_scale=self.guidance_scale, timestep_spacing=self.timestep_spacing,
+                               guidance_interval=None if gi is None else tuple(gi))
+
     def __post_init__(self) -> None:
         w = f"policy {self.name!r}: " if isinstance(self.name, str) else "policy: "
         if not (isinstance(self.name, str) and self.name and all(c.isalnum() or c in "-_" for c in self.name)):
@@ -362,20 +376,15 @@ class PolicySpec:
         if self.sizes is not None and not (isinstance(self.sizes, list) and self.sizes
                                            and all(_is_int(s) and s > 0 for s in self.sizes)):
             _fail(w, "sizes", "a non-empty list of data sizes", self.sizes)
-        if self.guidance_scale is not None and not (_is_num(self.guidance_scale) and self.guidance_scale >= 0):
-            _fail(w, "guidance_scale", "a number >= 0 (1: no guidance)", self.guidance_scale)
-        if self.kind == "generalist" and self.guidance_scale is not None:
-            _fail(w, "guidance_scale", "absent for a generalist policy (it has no guidance)", self.guidance_scale)
-        from ..specialist.configuration import TIMESTEP_SPACINGS, valid_guidance_interval
-
-        gi = self.guidance_interval
-        if gi is not None and (self.kind == "generalist" or not valid_guidance_interval(gi)):
-            _fail(w, "guidance_interval", "[low, high] with 0 <= low <= high <= 1, for a specialist or dual policy", gi)
-
-        if self.timestep_spacing is not None and (self.kind == "generalist"
-                                                  or self.timestep_spacing not in TIMESTEP_SPACINGS):
-            _fail(w, "timestep_spacing", f"one of {TIMESTEP_SPACINGS}, for a specialist or dual policy",
-                  self.timestep_spacing)
+        # the specialist's sampling options, checked where they live (SamplingOptions)
+        set_options = {k: getattr(self, k) for k in SAMPLING_FIELDS if getattr(self, k) is not None}
+        if self.kind == "generalist" and set_options:
+            name, value = next(iter(set_options.items()))
+            _fail(w, name, "absent for a generalist policy (it has no specialist to sample)", value)
+        try:
+            self.sampling
+        except ValueError as e:
+            raise ValueError(f"experiment config: {w}{str(e).removeprefix('sampling options: ')}") from None
         if self.staleness_limit is not None and (self.kind != "dual" or not _is_int(self.staleness_limit)
                                                  or self.staleness_limit <= 0):
             _fail(w, "staleness_limit", "an integer > 0 ticks, for a dual policy", self.staleness_limit)

@@ -301,7 +301,6 @@ class LeRobotDatasetWriter:
         arrays, T = validate_frames(frames, self.info["features"], self.user_keys)
         info = self.info
         feats = info["features"]
-        fps = self.fps
         ep_idx = self.num_episodes
         from_idx = int(info["total_frames"])
         tasks = list(self.tasks)
@@ -311,44 +310,13 @@ class LeRobotDatasetWriter:
             task_index = len(tasks)
             tasks.append(task)
 
-        frame_index = np.arange(T, dtype=np.int64)
-        columns: dict[str, np.ndarray] = dict(arrays)
-        columns["timestamp"] = (frame_index / fps).astype(np.float32)
-        columns["frame_index"] = frame_index
-        columns["episode_index"] = np.full(T, ep_idx, dtype=np.int64)
-        columns["index"] = np.arange(from_idx, from_idx + T, dtype=np.int64)
-        columns["task_index"] = np.full(T, task_index, dtype=np.int64)
-
-        # per-episode stats, for every feature (LeRobot includes the default ones)
-        ep_stats: dict[str, dict[str, np.ndarray]] = {}
-        for key, ft in feats.items():
-            if ft["dtype"] in IMAGE_DTYPES:
-                ep_stats[key] = compute_stats(image_stats_subsample(columns[key]), is_image=True)
-            else:
-                ep_stats[key] = compute_stats(columns[key], is_image=False)
-
+        columns = self._columns(arrays, T, ep_idx, from_idx, task_index)
+        ep_stats = self._stats_of(columns)
         staging = self.root / STAGING_DIR / uuid.uuid4().hex
         staging.mkdir(parents=True)
         moves: list[tuple[Path, Path]] = []
         try:
-            # videos
-            video_meta: dict[str, Any] = {}
-            new_video_info = {}
-            for key in self.video_keys:
-                chunk, file = chunk_file(self._next_video[key], self.chunks_size)
-                final = self.root / info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
-                staged = staging / f"video-{len(moves)}.mp4"
-                encode_video(staged, columns[key], fps, **self._enc)
-                n_frames, vinfo = probe_video(staged)
-                if n_frames is not None and n_frames != T:
-                    raise RuntimeError(f"encoding {key!r}: wrote {n_frames} frames instead of {T}")
-                if not feats[key].get("info"):
-                    new_video_info[key] = vinfo
-                moves.append((staged, final))
-                video_meta[f"videos/{key}/chunk_index"] = chunk
-                video_meta[f"videos/{key}/file_index"] = file
-                video_meta[f"videos/{key}/from_timestamp"] = 0.0
-                video_meta[f"videos/{key}/to_timestamp"] = T / fps
+            video_meta, new_video_info = self._stage_videos(staging, columns, T, moves)
 
             # data parquet
             chunk, file = chunk_file(self._next_data, self.chunks_size)
@@ -356,22 +324,7 @@ class LeRobotDatasetWriter:
             pq.write_table(data_table(self._schema, feats, columns, T, self._png_level), data_staged, compression="snappy")
             moves.append((data_staged, self.root / info["data_path"].format(chunk_index=chunk, file_index=file)))
 
-            # the episode's metadata row, columns in LeRobot's order
-            row: dict[str, Any] = {
-                "episode_index": ep_idx,
-                "tasks": [task],
-                "length": T,
-                "data/chunk_index": chunk,
-                "data/file_index": file,
-                "dataset_from_index": from_idx,
-                "dataset_to_index": from_idx + T,
-                **video_meta,
-            }
-            for feat, st in ep_stats.items():
-                for stat, value in st.items():
-                    row[f"stats/{feat}/{stat}"] = np.asarray(value).tolist()
-            row["meta/episodes/chunk_index"] = self._ep_file[0]
-            row["meta/episodes/file_index"] = self._ep_file[1]
+            row = self._episode_row(ep_idx, task, T, chunk, file, from_idx, video_meta, ep_stats)
 
             # tasks
             if len(tasks) != len(self.tasks):
@@ -395,13 +348,7 @@ class LeRobotDatasetWriter:
             moves.append((stats_staged, self.root / STATS_PATH))
 
             # info.json last: the commit point
-            new_info = json.loads(json.dumps(info, default=json_default))
-            for key, vinfo in new_video_info.items():
-                new_info["features"][key]["info"] = vinfo
-            new_info["total_episodes"] = ep_idx + 1
-            new_info["total_frames"] = from_idx + T
-            new_info["total_tasks"] = len(tasks)
-            new_info["splits"] = {"train": f"0:{ep_idx + 1}"}
+            new_info = self._next_info(new_video_info, ep_idx + 1, from_idx + T, len(tasks))
             info_staged = staging / "info.json"
             _dump_json(new_info, info_staged)
             moves.append((info_staged, self.root / INFO_PATH))
@@ -422,6 +369,83 @@ class LeRobotDatasetWriter:
         for key in self.video_keys:
             self._next_video[key] += 1
         return ep_idx
+
+    def _columns(self, arrays: dict[str, np.ndarray], T: int, ep_idx: int, from_idx: int,
+                 task_index: int) -> dict[str, np.ndarray]:
+        """The episode's user features plus LeRobot's default columns."""
+        frame_index = np.arange(T, dtype=np.int64)
+        columns: dict[str, np.ndarray] = dict(arrays)
+        columns["timestamp"] = (frame_index / self.fps).astype(np.float32)
+        columns["frame_index"] = frame_index
+        columns["episode_index"] = np.full(T, ep_idx, dtype=np.int64)
+        columns["index"] = np.arange(from_idx, from_idx + T, dtype=np.int64)
+        columns["task_index"] = np.full(T, task_index, dtype=np.int64)
+        return columns
+
+    def _stats_of(self, columns: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+        """Per-episode stats of every feature (LeRobot includes the default ones)."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for key, ft in self.info["features"].items():
+            if ft["dtype"] in IMAGE_DTYPES:
+                out[key] = compute_stats(image_stats_subsample(columns[key]), is_image=True)
+            else:
+                out[key] = compute_stats(columns[key], is_image=False)
+        return out
+
+    def _stage_videos(self, staging: Path, columns: dict[str, np.ndarray], T: int,
+                      moves: list[tuple[Path, Path]]) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Encode each camera's video into `staging` (its move appended to `moves`); returns the
+        episode row's video columns and the video info of features that have none yet."""
+        feats, fps = self.info["features"], self.fps
+        video_meta: dict[str, Any] = {}
+        new_video_info = {}
+        for key in self.video_keys:
+            chunk, file = chunk_file(self._next_video[key], self.chunks_size)
+            final = self.root / self.info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+            staged = staging / f"video-{len(moves)}.mp4"
+            encode_video(staged, columns[key], fps, **self._enc)
+            n_frames, vinfo = probe_video(staged)
+            if n_frames is not None and n_frames != T:
+                raise RuntimeError(f"encoding {key!r}: wrote {n_frames} frames instead of {T}")
+            if not feats[key].get("info"):
+                new_video_info[key] = vinfo
+            moves.append((staged, final))
+            video_meta[f"videos/{key}/chunk_index"] = chunk
+            video_meta[f"videos/{key}/file_index"] = file
+            video_meta[f"videos/{key}/from_timestamp"] = 0.0
+            video_meta[f"videos/{key}/to_timestamp"] = T / fps
+        return video_meta, new_video_info
+
+    def _episode_row(self, ep_idx: int, task: str, T: int, chunk: int, file: int, from_idx: int,
+                     video_meta: dict[str, Any], ep_stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+        """The episode's metadata row, columns in LeRobot's order."""
+        row: dict[str, Any] = {
+            "episode_index": ep_idx,
+            "tasks": [task],
+            "length": T,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": from_idx,
+            "dataset_to_index": from_idx + T,
+            **video_meta,
+        }
+        for feat, st in ep_stats.items():
+            for stat, value in st.items():
+                row[f"stats/{feat}/{stat}"] = np.asarray(value).tolist()
+        row["meta/episodes/chunk_index"] = self._ep_file[0]
+        row["meta/episodes/file_index"] = self._ep_file[1]
+        return row
+
+    def _next_info(self, new_video_info: dict[str, Any], episodes: int, frames: int, n_tasks: int) -> dict:
+        """info.json after this episode (a copy; the current one is unchanged until the commit)."""
+        new_info = json.loads(json.dumps(self.info, default=json_default))
+        for key, vinfo in new_video_info.items():
+            new_info["features"][key]["info"] = vinfo
+        new_info["total_episodes"] = episodes
+        new_info["total_frames"] = frames
+        new_info["total_tasks"] = n_tasks
+        new_info["splits"] = {"train": f"0:{episodes}"}
+        return new_info
 
     # -- closing ---------------------------------------------------------------------------------
     def close(self) -> None:
