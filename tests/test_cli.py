@@ -60,6 +60,9 @@ def test_quickstart_fast_smoke(tmp_path):
     tc = json.loads((out / "specialist" / "train_config.json").read_text())
     assert tc["generalist"] == str(out / "generalist") and tc["cache"] == str(out / "cache")
     assert set(summary["times_s"]) >= {"train_generalist_s", "cache_s", "train_specialist_s", "eval_s"}
+    assert summary["plan"]["pretrained_generalist"] is None  # trained from scratch by default
+    assert json.loads((out / "generalist" / "train_config.json").read_text()).get("init_from") is None
+    assert main(["quickstart", "--fast", "--generalist", "tiny-mt50", "--out", str(out)]) == 2  # resumes its own only
 
 
 def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_path, dual, capsys):
@@ -74,9 +77,10 @@ def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_p
     tuned = json.loads(next((out / "generalist" / "checkpoints").glob("step-*/pretrained_model/config.json")).read_text())
     assert tuned["generalist"]["image_keys"] == ["observation.images.topview"]
     assert tuned["extra"]["camera_map"] == {"observation.images.topview": "observation.images.cam"}
-    # the directory resumes the generalist it began with only
-    assert main(["quickstart", "--fast", "--out", str(out)]) == 2
-    assert "holds a generalist fine-tuned from" in capsys.readouterr().err
+    # the directory resumes the generalist it began with only: not another one, not one from scratch
+    for other in (["--generalist", "tiny-mt50"], [], ["--generalist", "scratch"]):
+        assert main(["quickstart", "--fast", *other, "--out", str(out)]) == 2
+        assert f"holds a generalist fine-tuned from {dual['generalist']}" in capsys.readouterr().err
 
 
 @pytest.mark.slow

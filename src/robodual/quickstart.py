@@ -1,11 +1,12 @@
 """`robodual quickstart`: the whole dual-system pipeline on an embedded default, on a CPU.
 
-Collects scripted Meta-World demonstrations, trains the tiny VLA generalist on them, caches its
-outputs on every training frame, trains the `cpu` preset specialist conditioned on them
-(latency-aware), and evaluates the dual policy, the generalist running asynchronously on simulated
-time, on seeds the demonstrations never used. About two hours on two CPU cores, most of it the
-generalist's training; `specialist_only` (`--specialist-only`) skips the generalist and its cache.
-The README states what each reaches and takes.
+Collects scripted Meta-World demonstrations, trains the tiny VLA generalist on them (or, with
+`generalist="tiny-mt50"`, fine-tunes the shipped pretrained one, whose 41 pretraining tasks
+exclude the quickstart's), caches its outputs on every training frame, trains the `cpu` preset
+specialist conditioned on them (latency-aware), and evaluates the dual policy, the generalist
+running asynchronously on simulated time, on seeds the demonstrations never used.
+`specialist_only` (`--specialist-only`) skips the generalist and its cache. The README states
+what each reaches and takes.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ class QuickstartPlan:
 
 
 DUAL = QuickstartPlan()
+# The dual quickstart on a pretrained generalist (`--generalist NAME|DIR`): a short fine-tune.
+FINE_TUNED = QuickstartPlan(pretrained_generalist="tiny-mt50", generalist_steps=500)
 # Measured on this plan with guidance 1 (README); scale 3 on every step, the paper's, did worse.
 SPECIALIST_ONLY = QuickstartPlan(dual=False, guidance_scale=1.0, instruction_augmentation=False, text_pooling="tokens")
 
@@ -87,17 +90,24 @@ def _refuse_other_generalist(out: Path, pretrained: str | None) -> None:
     if not saved.is_file():
         return
     began = json.loads(saved.read_text()).get("init_from")
-    if (began is None) != (pretrained is None):
+
+    def same(a: str | None, b: str | None) -> bool:
+        if a is None or b is None:
+            return a is b
+        return a == b or (Path(a).exists() and Path(b).exists() and Path(a).resolve() == Path(b).resolve())
+
+    if not same(began, pretrained):
         held = f"a generalist fine-tuned from {began}" if began else "a generalist trained from scratch"
-        raise ValueError(f"quickstart: {out} holds {held}; run it {'with --generalist ' + began if began else 'without --generalist'} "
+        raise ValueError(f"quickstart: {out} holds {held}; run it with --generalist {began or 'scratch'} "
                          "to continue it, or choose another --out")
 
 
 def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = False,
                    specialist_only: bool = False, generalist: str | None = None,
                    generalist_steps: int | None = None) -> dict:
-    """Run the quickstart into `out`. generalist: fine-tune this pretrained generalist (a shipped
-    name or a directory) instead of training one from scratch; generalist_steps: its steps."""
+    """Run the quickstart into `out`. generalist: a pretrained generalist to fine-tune (a shipped
+    name or a directory) instead of training one from scratch ("scratch", the default);
+    generalist_steps: its steps (default 500 fine-tuning, 3000 from scratch)."""
     import torch
 
     from .envs.collect import collect
@@ -111,15 +121,18 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
 
     if threads:
         torch.set_num_threads(threads)
+    if specialist_only and (generalist is not None or generalist_steps is not None):
+        raise ValueError("quickstart: --generalist and --generalist-steps need the dual quickstart "
+                         "(without --specialist-only)")
     plan = SPECIALIST_ONLY if specialist_only else DUAL
+    if generalist not in (None, "scratch"):
+        plan = replace(FINE_TUNED, pretrained_generalist=generalist)
+    if generalist_steps is not None:
+        if generalist_steps < 1:
+            raise ValueError(f"quickstart: --generalist-steps must be >= 1, got {generalist_steps}")
+        plan = replace(plan, generalist_steps=generalist_steps)
     if fast:
         plan = _fast(plan)
-    if generalist is not None or generalist_steps is not None:
-        if specialist_only:
-            raise ValueError("quickstart: --generalist and --generalist-steps need the dual quickstart "
-                             "(without --specialist-only)")
-        plan = replace(plan, pretrained_generalist=generalist or plan.pretrained_generalist,
-                       generalist_steps=generalist_steps or plan.generalist_steps)
     out = Path(out)
     _refuse_other_mode(out, plan.dual)
     _refuse_other_generalist(out, plan.pretrained_generalist)
