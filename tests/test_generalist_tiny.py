@@ -99,6 +99,35 @@ def test_generate_shapes_ids_and_latents(model):
     torch.testing.assert_close(out.latents, ref.latents, rtol=1e-4, atol=1e-5)
 
 
+def test_first_step_accuracy_scores_the_chunks_first_action_only(model):
+    """The teacher-forced metrics: token accuracy over every real action token, first-step
+    accuracy over the first action's tokens, each the greedy argmax of the same logits."""
+    imgs = {CAM: torch.as_tensor(images()[CAM])}
+    states, mask = model.encode_text(["push the block", "open the drawer"])
+    own = model.generate(imgs, ["push the block", "open the drawer"]).actions  # its own greedy chunk: all hits
+    with torch.no_grad():
+        _, m = model(imgs, states, mask, own, return_accuracy=True)
+    assert float(m["token_accuracy"]) == 1.0 and float(m["first_step_accuracy"]) == 1.0
+    acts = own.clone()
+    acts[:, 0, 0] = torch.where(acts[:, 0, 0] > 0, -0.99, 0.99)  # the first token of each chunk now misses
+    with torch.no_grad():
+        _, m = model(imgs, states, mask, acts, return_accuracy=True)
+        assert float(m["first_step_accuracy"]) <= 0.75
+        prefix, valid = model.embed_prompt(imgs, states, mask)
+        ids, lm = model.target_tokens(acts)
+        P = prefix.shape[1]
+        x = torch.cat([prefix, model.embed(ids[:, :-1]) + model.pos[:, P: P + ids.shape[1] - 1]], 1)
+        kv = torch.cat([valid, torch.ones_like(ids[:, :-1], dtype=torch.bool)], 1)
+        logits = model.run(x, kv)[0][:, P - 1:]
+    first_id = model.tokenizer.first_id
+    hit = (logits[..., first_id:].argmax(-1) + first_id) == ids
+    act = ~model.separator_positions()
+    assert float(m["token_accuracy"]) == pytest.approx(hit[:, act].float().mean().item())
+    assert float(m["first_step_accuracy"]) == pytest.approx(hit[:, :4].float().mean().item())
+    assert set(model.compute_loss({"images": imgs, "instructions": ["push the block", "open the drawer"],
+                                   "actions": acts})[1]) == {"token_accuracy", "first_step_accuracy"}
+
+
 def test_latent_layer_selects_a_hidden_state():
     torch.manual_seed(0)
     a = TinyGeneralist(tiny_config(latent_layer=-1)).eval()

@@ -242,8 +242,13 @@ class TinyGeneralist(Generalist):
         self, images: dict, text_states: torch.Tensor, text_mask: torch.Tensor, actions: torch.Tensor,
         action_mask: torch.Tensor | None = None, return_accuracy: bool = False,
     ):
-        """Teacher-forced loss (the module call, so that DDP sees it). Accuracy = greedy argmax
-        over the action ids on the real action tokens."""
+        """Teacher-forced loss (the module call, so that DDP sees it). With `return_accuracy`, also
+        {"token_accuracy": greedy argmax over the action ids on the real action tokens,
+        "first_step_accuracy": the same on the chunk's first action only}. Teacher forcing feeds
+        each step the demonstration's previous one, and consecutive actions are alike, so a model
+        that copies the previous step scores a high token accuracy while decoding its own chunks
+        badly; the first step has nothing to copy, and says how well the image and instruction
+        are read."""
         prefix, valid = self.embed_prompt(images, text_states, text_mask)
         ids, lm = self.target_tokens(actions, action_mask)
         P, D = prefix.shape[1], ids.shape[1]
@@ -259,15 +264,17 @@ class TinyGeneralist(Generalist):
         with torch.no_grad():
             act = lm & ~self.separator_positions().to(lm.device)[None]
             pred = logits[..., self.tokenizer.first_id:].argmax(-1) + self.tokenizer.first_id
-            acc = ((pred == ids) & act).sum().float() / act.sum().clamp_min(1)
-        return loss, acc
+            hit = (pred == ids) & act
+            acc = hit.sum().float() / act.sum().clamp_min(1)
+            A = self.config.action_dim
+            first = hit[:, :A].sum().float() / act[:, :A].sum().clamp_min(1)
+        return loss, {"token_accuracy": acc, "first_step_accuracy": first}
 
     def compute_loss(self, batch: dict, model: nn.Module | None = None) -> tuple[torch.Tensor, dict]:
         """See `Generalist.compute_loss`; the instruction goes through the frozen text encoder."""
         states, mask = self.encode_text(batch["instructions"])
-        loss, acc = (model or self)(batch["images"], states, mask, batch["actions"].to(self.device),
-                                    batch.get("action_mask"), return_accuracy=True)
-        return loss, {"token_accuracy": acc}
+        return (model or self)(batch["images"], states, mask, batch["actions"].to(self.device),
+                               batch.get("action_mask"), return_accuracy=True)
 
     # --- inference ----------------------------------------------------------------------------
     @torch.no_grad()
