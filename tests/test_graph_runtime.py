@@ -170,7 +170,7 @@ def test_a_policy_compiles_again_whenever_its_weights_change():
     assert pickle.loads(pickle.dumps(policy.model)) is not None  # no sessions on the model itself
 
 
-def test_auto_takes_the_graph_on_cpu_float32_and_fast_otherwise():
+def test_auto_takes_the_graph_on_cpu_float32_at_batch_1_and_fast_otherwise():
     """For a policy's control step (`resolve_inference`); `sample` itself never picks the graph."""
     model = model_of()
     sched = make_scheduler(model.cfg)
@@ -180,6 +180,10 @@ def test_auto_takes_the_graph_on_cpu_float32_and_fast_otherwise():
     assert resolve_inference(model, sched, "eager", cond) == "eager"
     noise = torch.randn(1, 6, 3)
     assert torch.equal(sample(model, sched, cond, noise=noise), sample(model, sched, cond, noise=noise, inference="fast"))
+    # a batch takes the fast path under auto (the graph is slower there), the graph when asked
+    batch = make_cond(B=4, L=5)
+    assert resolve_inference(model, sched, "auto", batch) == "fast"
+    assert resolve_inference(model, sched, "ort", batch) == "ort"
     bf16 = dataclasses.replace(cond, proprio=cond.proprio.bfloat16())
     assert resolve_inference(model, sched, "auto", bf16) == "fast"
     with pytest.raises(ValueError, match="float32"):

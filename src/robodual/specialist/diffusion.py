@@ -14,7 +14,7 @@ default) is "fast" where covered, else "eager" with a one-time warning saying wh
 the fast path into one ONNX graph for this call (`specialist/graph_runtime.GraphSampler`; CPU,
 float32, needs onnxruntime) and raises when it cannot run. Repeated graph calls go through a
 `GraphSampler` held by its owner: `SpecialistPolicy` compiles one and, with "auto", prefers it
-on a CPU (`resolve_inference` says which path a call takes).
+on a CPU for a single observation (`resolve_inference` says which path a call takes).
 """
 
 from __future__ import annotations
@@ -200,14 +200,16 @@ def graph_reason(model: SpecialistModel, scheduler, cond: SpecialistCondition) -
 
 def resolve_inference(model: SpecialistModel, scheduler, inference: str, cond: SpecialistCondition) -> str:
     """The path a policy's control step takes for this call: "ort" (its compiled graph), "fast" or
-    "eager"; "auto" prefers the graph where it can run (see the module doc)."""
+    "eager". "auto" takes the graph for a single observation (batch 1, the control loop's case)
+    where it can run, and the fast path for a batch, where the graph's gain over it is gone (at
+    the paper's size and batch 4 the graph is the slower of the two)."""
     if inference == "ort":
         reason = graph_reason(model, scheduler, cond)
         if reason is not None:
             raise ValueError(f"inference='ort' cannot run: {reason}. Use inference='fast' or 'auto'.")
         return "ort"
     fast = use_fast_path(model, scheduler, inference)
-    if inference == "auto" and fast and graph_reason(model, scheduler, cond) is None:
+    if inference == "auto" and fast and cond.batch_size == 1 and graph_reason(model, scheduler, cond) is None:
         return "ort"
     return "fast" if fast else "eager"
 
