@@ -16,6 +16,8 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from .specialist.sampling import SamplingOptions
+
 
 @dataclass
 class QuickstartPlan:
@@ -42,8 +44,9 @@ class QuickstartPlan:
     steps: int = 3000
     batch_size: int = 64
     lr: float = 3e-4  # the paper's 1e-4 is for long GPU runs; a short CPU run learns faster at 3e-4
-    # None: the checkpoint's default, the paper's scale 3 on the first denoising step only
-    guidance_scale: float | None = None
+    # how the specialist samples, written into its checkpoint as what it was measured with
+    # (unset fields: the config's defaults, the paper's scale 3 on the first denoising step only)
+    sampling: SamplingOptions = field(default_factory=SamplingOptions)
     # specialist only: one instruction string per task and the text encoder's token states, the
     # settings its figure was measured with (the trainer's defaults did no better: README). The dual
     # specialist trains with the defaults (instruction augmentation; its latents are the generalist's).
@@ -58,7 +61,8 @@ DUAL = QuickstartPlan()
 # The dual quickstart on a pretrained generalist (`--generalist NAME|DIR`): a short fine-tune.
 FINE_TUNED = QuickstartPlan(pretrained_generalist="tiny-mt50", generalist_steps=500)
 # Measured on this plan with guidance 1 (README); scale 3 on every step, the paper's, did worse.
-SPECIALIST_ONLY = QuickstartPlan(dual=False, guidance_scale=1.0, instruction_augmentation=False, text_pooling="tokens")
+SPECIALIST_ONLY = QuickstartPlan(dual=False, sampling=SamplingOptions(guidance_scale=1.0),
+                                 instruction_augmentation=False, text_pooling="tokens")
 
 
 def _fast(plan: QuickstartPlan) -> QuickstartPlan:
@@ -180,7 +184,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
     what = "dual specialist, conditioned on the generalist," if plan.dual else "specialist"
     print(f"[{next(stage)}/{stages}] training the cpu-preset {what} for {plan.steps} steps -> {run}")
     t = time.perf_counter()
-    overrides = {} if plan.guidance_scale is None else {"guidance_scale": plan.guidance_scale}
+    overrides = plan.sampling.overrides()
     tc = SpecialistTrainConfig(dataset=str(data), out=str(run), preset="cpu", steps=plan.steps,
                                batch_size=plan.batch_size, lr=plan.lr, save_every=max(1, plan.steps // 6),
                                overrides=overrides, instruction_augmentation=plan.instruction_augmentation,

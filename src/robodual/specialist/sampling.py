@@ -33,8 +33,8 @@ class SamplingOptions:
         timestep_spacing: which training steps DDIM visits, one of TIMESTEP_SPACINGS.
         num_inference_steps: denoising steps (the paper's 5).
         inference: how sampling runs, one of `diffusion.INFERENCE_MODES` ("auto": the ONNX graph
-            on a CPU with onnxruntime, else the fast path where it covers the model, else the
-            plain module code).
+            on a CPU with onnxruntime for a single observation, else the fast path where it
+            covers the model, else the plain module code).
     """
 
     guidance_scale: float | None = None
