@@ -6,6 +6,7 @@ guessing, bad addresses)."""
 from __future__ import annotations
 
 import errno
+import logging
 import math
 import os
 import re
@@ -387,6 +388,44 @@ def test_an_idle_session_is_closed_and_the_policy_freed(dual):
         assert srv.counts["idle_timeouts"] >= 1
     finally:
         srv.stop()
+
+
+def _frozen_client(port: int) -> socket.socket:
+    """A websocket client that completes the handshake and then never reads again: it answers no
+    ping and no close frame, as a robot process that froze or lost its network."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+              b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    assert s.recv(4096).startswith(b"HTTP/1.1 101")
+    return s
+
+
+def test_a_client_that_stops_answering_pings_is_one_warning_line_not_a_traceback(dual, caplog):
+    """websockets logs this ordinary end of a connection as ERROR "keepalive ping failed" with a
+    traceback; the server's log has one warning line for it and the server keeps serving."""
+    srv = serve_dual(dual, keepalive_s=0.2, hello_timeout_s=30)
+    try:
+        with caplog.at_level(logging.INFO, logger="robodual.server"):
+            frozen = _frozen_client(srv.port)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not any("stopped answering pings" in r.getMessage()
+                                                          for r in caplog.records):
+                time.sleep(0.05)
+            frozen.close()
+        pings = [r for r in caplog.records if "ping" in r.getMessage()]
+        assert [r.levelname for r in pings] == ["WARNING"], [r.getMessage() for r in pings]
+        assert "keepalive ping timeout" in pings[0].getMessage()
+        assert not any(r.exc_info for r in caplog.records)
+        with PolicyClient(srv.url) as client:  # still serving
+            client.reset("push the block")
+            assert np.isfinite(client.act(robot_obs(np.random.default_rng(0)))).all()
+    finally:
+        srv.stop()
+
+
+def test_keepalive_must_be_positive(dual):
+    with pytest.raises(ValueError, match="keepalive_s must be > 0"):
+        serve_dual(dual, keepalive_s=0)
 
 
 HUGE_STATES = {

@@ -103,7 +103,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
 
     from ..server.net import bind_socket, check_exposure
 
-    for flag, v in (("--hello-timeout", a.hello_timeout), ("--max-pending", a.max_pending),
+    for flag, v in (("--hello-timeout", a.hello_timeout), ("--keepalive", a.keepalive), ("--max-pending", a.max_pending),
                     ("--max-instruction-chars", a.max_instruction_chars)):
         if not v > 0:
             raise ValueError(f"{flag} must be > 0, got {v}")
@@ -140,7 +140,7 @@ def cmd_serve(a: argparse.Namespace) -> None:
         server = PolicyServer(stepper, host=a.host, token=token, sock=sock, hello_timeout_s=a.hello_timeout,
                               idle_timeout_s=a.idle_timeout or None, max_pending=a.max_pending,
                               max_auth_failures=a.max_auth_failures, lockout_s=a.lockout,
-                              insecure_no_token=a.insecure_no_token)
+                              keepalive_s=a.keepalive, insecure_no_token=a.insecure_no_token)
         previous = signal.signal(signal.SIGTERM, lambda *_: server.shutdown())  # a clean stop, worker closed
         print(f"serving {a.policy} on {server.url} ({'token required' if token else 'no token'}); Ctrl-C stops",
               flush=True)
@@ -378,6 +378,9 @@ def _add_serve(sub) -> None:
     sv.add_argument("--idle-timeout", type=float, default=60.0,
                     help="seconds without a request after which a robot's session is closed, freeing the policy "
                          "for the next robot (default 60; 0: never)")
+    sv.add_argument("--keepalive", type=float, default=20.0,
+                    help="seconds between the server's pings; a client that has not answered one within this "
+                         "long is disconnected (default 20)")
     sv.add_argument("--max-auth-failures", type=int, default=5,
                     help="wrong tokens from one address within --lockout seconds that lock it out")
     sv.add_argument("--lockout", type=float, default=60.0, help="seconds an address is locked out for")

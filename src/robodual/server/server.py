@@ -24,6 +24,8 @@ What a robot can rely on, and what no client can take from it:
 * failing to accept a connection (e.g. out of file descriptors: EMFILE) is logged and survived;
   the server only stops on shutdown() or on a broken listening socket, and then `serve_forever`
   raises ServerError (the CLI exits non-zero);
+* the server pings every connection every `keepalive_s` and disconnects one that has not
+  answered a ping within `keepalive_s`, with one warning line in the log;
 * an action is never NaN or inf: such a step is answered with a `fault` (kind
   `non_finite_action`) and the policy's aggregation buffer is cleared, so it cannot poison the
   next ticks; states outside the policy's normalisation range are refused before the model.
@@ -51,6 +53,26 @@ from ..runtime.dual_runtime import StaleGeneralistError
 from .net import bind_socket, check_exposure
 
 log = logging.getLogger("robodual.server")
+#: websockets' own connection log (open, closed, keepalive), one line per event (`_OneLine`)
+ws_log = logging.getLogger("robodual.server.websockets")
+
+
+class _OneLine(logging.Filter):
+    """websockets logs a keepalive ping timeout, an ordinary way for a connection to end (the
+    client froze, or its network went), as an ERROR "keepalive ping failed" with the traceback of
+    the ConnectionClosedError it raised while closing: this makes it one warning line with the
+    exception's message. Other records pass unchanged."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if record.getMessage() == "keepalive ping failed" and isinstance(exc, ConnectionClosed):
+            record.msg, record.args = "a client stopped answering pings and was disconnected (%s)", (exc,)
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.exc_info = record.exc_text = None
+        return True
+
+
+ws_log.addFilter(_OneLine())
 
 MAX_MESSAGE_BYTES = 64 * 2**20
 #: the largest message before a valid hello (a hello is a few bytes)
@@ -212,16 +234,19 @@ class PolicyServer:
                  *, sock: socket.socket | None = None, hello_timeout_s: float = DEFAULT_HELLO_TIMEOUT_S,
                  idle_timeout_s: float | None = DEFAULT_IDLE_TIMEOUT_S, max_pending: int = DEFAULT_MAX_PENDING,
                  auth_failure_delay_s: float = 0.5, max_auth_failures: int = 5, lockout_s: float = 60.0,
-                 insecure_no_token: bool = False):
+                 keepalive_s: float = 20.0, insecure_no_token: bool = False):
         self.stepper, self.host, self.port, self.token = stepper, host, port, token or None
         check_exposure(host, self.token, insecure_no_token)
         if not hello_timeout_s > 0:
             raise ValueError(f"hello_timeout_s must be > 0, got {hello_timeout_s}")
         if idle_timeout_s is not None and not idle_timeout_s > 0:
             raise ValueError(f"idle_timeout_s must be > 0 (or None: no idle timeout), got {idle_timeout_s}")
+        if not keepalive_s > 0:
+            raise ValueError(f"keepalive_s must be > 0, got {keepalive_s}")
         if max_pending < 1 or max_auth_failures < 1:
             raise ValueError("max_pending and max_auth_failures must be >= 1")
         self.hello_timeout_s, self.idle_timeout_s = float(hello_timeout_s), idle_timeout_s
+        self.keepalive_s = float(keepalive_s)
         self.max_pending, self.max_auth_failures = int(max_pending), int(max_auth_failures)
         self.auth_failure_delay_s, self.lockout_s = float(auth_failure_delay_s), float(lockout_s)
         self._token = None if self.token is None else self.token.encode("utf-8", "surrogatepass")
@@ -473,7 +498,9 @@ class PolicyServer:
             self._sock = bind_socket(self.host, self.port)
         self.port = self._sock.getsockname()[1]
         self._ws_server = serve(self._handle, sock=self._sock, max_size=MAX_HELLO_BYTES, max_queue=4,
-                                compression=None, open_timeout=self.hello_timeout_s, close_timeout=5)
+                                compression=None, open_timeout=self.hello_timeout_s,
+                                close_timeout=min(5.0, self.keepalive_s), ping_interval=self.keepalive_s,
+                                ping_timeout=self.keepalive_s, logger=ws_log)
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._done.clear()
