@@ -65,6 +65,7 @@ def test_quickstart_fast_smoke(tmp_path):
     assert main(["quickstart", "--fast", "--generalist", "tiny-mt50", "--out", str(out)]) == 2  # resumes its own only
 
 
+@pytest.mark.slow
 def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_path, dual, capsys):
     """--generalist: the pretrained generalist (here one trained on a 16 px camera "cam") is
     fine-tuned on the quickstart's topview 64 px data, then cached, conditioned on and evaluated."""

@@ -18,7 +18,8 @@ import pytest
 from experiment_fixtures import tiny_experiment
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian: apt-get install chromium)")
+pytestmark = [pytest.mark.slow,  # a real browser: the full suite, not the edit loop
+              pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian: apt-get install chromium)")]
 
 SECTIONS = ["Claims", "Success per policy and task", "Success per task", "Data efficiency", "Ablations",
             "Paraphrase robustness", "Scene variations", "Control rate and latency", "First episodes", "Configuration",

@@ -412,10 +412,11 @@ def test_a_client_that_stops_answering_pings_is_one_warning_line_not_a_traceback
                                                           for r in caplog.records):
                 time.sleep(0.05)
             frozen.close()
-        pings = [r for r in caplog.records if "ping" in r.getMessage()]
-        assert [r.levelname for r in pings] == ["WARNING"], [r.getMessage() for r in pings]
+        ours = [r for r in caplog.records if r.name == "robodual.server.websockets"]  # not other tests' threads
+        pings = [r for r in ours if "ping" in r.getMessage()]
+        assert [r.levelname for r in pings] == ["WARNING"], [(r.levelname, r.getMessage()) for r in ours]
         assert "keepalive ping timeout" in pings[0].getMessage()
-        assert not any(r.exc_info for r in caplog.records)
+        assert not any(r.exc_info for r in ours)
         with PolicyClient(srv.url) as client:  # still serving
             client.reset("push the block")
             assert np.isfinite(client.act(robot_obs(np.random.default_rng(0)))).all()

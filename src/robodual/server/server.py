@@ -51,28 +51,9 @@ from websockets.sync.server import serve
 from ..policies import guard
 from ..runtime.dual_runtime import StaleGeneralistError
 from .net import bind_socket, check_exposure
+from .ws_log import ws_log
 
 log = logging.getLogger("robodual.server")
-#: websockets' own connection log (open, closed, keepalive), one line per event (`_OneLine`)
-ws_log = logging.getLogger("robodual.server.websockets")
-
-
-class _OneLine(logging.Filter):
-    """websockets logs a keepalive ping timeout, an ordinary way for a connection to end (the
-    client froze, or its network went), as an ERROR "keepalive ping failed" with the traceback of
-    the ConnectionClosedError it raised while closing: this makes it one warning line with the
-    exception's message. Other records pass unchanged."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        exc = record.exc_info[1] if record.exc_info else None
-        if record.getMessage() == "keepalive ping failed" and isinstance(exc, ConnectionClosed):
-            record.msg, record.args = "a client stopped answering pings and was disconnected (%s)", (exc,)
-            record.levelno, record.levelname = logging.WARNING, "WARNING"
-            record.exc_info = record.exc_text = None
-        return True
-
-
-ws_log.addFilter(_OneLine())
 
 MAX_MESSAGE_BYTES = 64 * 2**20
 #: the largest message before a valid hello (a hello is a few bytes)
