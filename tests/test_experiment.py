@@ -715,3 +715,17 @@ def test_a_pretrained_generalist_is_fine_tuned_from_its_weights(tmp_path):
     base = GeneralistPolicy.from_pretrained(pre.directory(root) / "run")
     assert policy.config.to_dict() == base.config.to_dict()
     assert all(read_done(s.directory(root)) is not None for s in plan.steps)
+
+
+def test_a_rows_own_cameras_are_the_sensors_its_hash_resolves():
+    """A row that trains on some of the recorded cameras (the added-sensor ablation records two)
+    hashes the model its trainer builds: its own cameras' sensors, not every recorded one."""
+    from robodual.experiment.plan import resolved_training
+    from robodual.training.config import SpecialistTrainConfig
+
+    def sensors(cams):
+        tc = SpecialistTrainConfig(dataset="d", out="o", preset="cpu", cameras=cams)
+        return [s["name"] for s in resolved_training(tc, ["topview", "gripperPOV"], 64)["model"]["sensors"]]
+
+    assert sensors(["topview"]) == ["observation.images.topview"]
+    assert sensors(None) == ["observation.images.topview", "observation.images.gripperPOV"]

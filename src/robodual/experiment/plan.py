@@ -98,7 +98,7 @@ def resolved_training(train, cameras: list[str], image_size: int, pretrained: bo
     out = {"train": _what(asdict(train))}
     if pretrained:
         return out
-    keys = [f"observation.images.{c}" for c in cameras]
+    keys = [f"observation.images.{c}" for c in (train.cameras or cameras)]  # the run's own, else the data's
     if isinstance(train, GeneralistTrainConfig):
         from ..training.train_generalist import generalist_config
 
