@@ -391,7 +391,10 @@ def test_the_result_store_holds_every_result_and_a_fresh_directory_reruns_nothin
     assert sorted((key(r), r["successes"], r["n"]) for r in a["success"]) == \
         sorted((key(r), r["successes"], r["n"]) for r in b["success"])
     assert b["missing_steps"] == [] and len(b["restored_steps"]) == len(results)
-    assert "come from the committed result store" in (other / "report.html").read_text()
+    page = (other / "report.html").read_text()
+    assert "come from the committed result store" in page
+    assert cfg.eval.videos  # recorded in the run, kept out of the store: the page says why they are missing
+    assert "results restored from the committed result store carry none" in page
 
 
 @pytest.mark.slow

@@ -327,7 +327,10 @@ def _videos_html(res: dict, root: Path) -> str:
         if any("<video" in x for x in cells):
             rows.append(f"<tr><th>{html.escape(p['name'])}</th>{''.join(cells)}</tr>")
     if not rows:
-        return '<p class="na">No episode videos were recorded (eval.videos = 0).</p>'
+        if not res["config"].get("eval", {}).get("videos"):
+            return '<p class="na">No episode videos were recorded (eval.videos = 0).</p>'
+        return ('<p class="na">No episode videos are in this directory: results restored from the committed '
+                'result store carry none (the videos stay in the experiment directory that ran them).</p>')
     return f"<p>First evaluation episode, {size} demos/task.</p>" + _table(["policy"] + res["tasks"], rows, "videos")
 
 
