@@ -3,6 +3,7 @@ reuse and rebuild, reads of only the frames a batch needs, and the rank shards o
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -16,7 +17,7 @@ from helpers import write_synthetic_dataset
 from test_dataset import CAM, build_lerobot_style_dataset, make_episode, make_features, write_dataset
 
 from robodual.data import LeRobotDataset, LeRobotDatasetWriter
-from robodual.data.frame_store import open_frame_store, store_path
+from robodual.data.frame_store import fallback_dir, open_frame_store, store_path
 from robodual.data.sampler import ChunkSampler, shard_range
 
 SAMPLER_KEYS = [CAM, "observation.state", "action", "episode_index", "task_index"]
@@ -155,6 +156,36 @@ def test_unwritable_store_place_is_a_clear_error(tmp_path):
         open_frame_store(LeRobotDataset(root), [IMG_CAM], blocker / "stores", progress=False)
     with pytest.raises(ValueError, match="not an image or video feature"):
         open_frame_store(LeRobotDataset(root), ["action"], progress=False)
+
+
+def test_unwritable_dataset_directory_falls_back_to_the_user_cache(tmp_path, monkeypatch):
+    """A dataset whose own directory cannot hold the store (here its `.robodual` place is a file,
+    which blocks even root; a read-only mount acts the same) keeps its frames in the user cache
+    directory, with a warning naming it, and reads the same frames as the in-memory path."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    root = write_synthetic_dataset(tmp_path / "ds", episodes=2, length=5)
+    (Path(root) / ".robodual").write_text("not a directory")
+    ds = LeRobotDataset(root)
+    with pytest.warns(UserWarning, match="cannot be written.*frame_store_dir"):
+        store = open_frame_store(ds, [IMG_CAM], progress=False)
+    assert store.path.parent == fallback_dir(ds)
+    assert str(store.path).startswith(str(tmp_path / "cache" / "robodual" / "frames"))
+    np.testing.assert_array_equal(store[IMG_CAM][np.arange(ds.num_frames)], ds.load_columns([IMG_CAM])[IMG_CAM])
+    other = write_synthetic_dataset(tmp_path / "ds2", episodes=1, length=5)
+    assert fallback_dir(LeRobotDataset(other)) != fallback_dir(ds)  # one place per dataset
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
+def test_read_only_dataset_directory_falls_back(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    root = Path(write_synthetic_dataset(tmp_path / "ds", episodes=2, length=5))
+    root.chmod(0o555)
+    try:
+        with pytest.warns(UserWarning, match="cannot be written"):
+            store = open_frame_store(LeRobotDataset(root), [IMG_CAM], progress=False)
+        assert store.path.parent == fallback_dir(LeRobotDataset(root))
+    finally:
+        root.chmod(0o755)
 
 
 def test_shards_are_disjoint_balanced_and_cover_every_frame():

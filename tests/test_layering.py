@@ -7,7 +7,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / "src" / "robodual"
 
-#: package -> the robodual packages it may import (docs/architecture.md); "(root)" = records, atomic
+#: package -> the robodual packages it may import (docs/architecture.md); "(root)" = records, atomic, paths
 ALLOWED = {
     "(root)": set(),
     "common": set(),
@@ -54,7 +54,7 @@ def _package(mod: str) -> str:
         return "client"
     parts = mod.split(".")
     if len(parts) == 2 and (SRC / f"{parts[1]}.py").is_file():
-        return "(root)" if parts[1] in ("records", "atomic", "__init__") else parts[1]
+        return "(root)" if parts[1] in ("records", "atomic", "paths", "__init__") else parts[1]
     return parts[1] if len(parts) > 1 else "(root)"
 
 

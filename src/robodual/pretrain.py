@@ -26,8 +26,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from .paths import user_cache_dir
+
 #: Where the recipe runs by default: outside any work tree, so that it outlives a checkout.
-DEFAULT_ROOT = Path("~/.cache/robodual/pretrain").expanduser()
+DEFAULT_ROOT = user_cache_dir("pretrain")
 #: In the repository: one resumable checkpoint per recipe (`export_resume_state`), overwritten.
 RESUME_ROOT = Path(__file__).resolve().parents[2] / "pretraining"
 

@@ -11,7 +11,9 @@ it owns. Reads go through the page cache, which the kernel shares between proces
 under pressure, and never count towards the process's RSS; a memory map would (every touched page
 of a mapping counts as resident), so the store maps nothing.
 
-Layout (default ``<dataset>/.robodual/``, or a directory of the user's)::
+Layout (default ``<dataset>/.robodual/``, or a directory of the user's; a dataset directory that
+cannot be written, such as a read-only mount or another user's copy, falls back to
+``<user cache>/frames/<hash of the dataset's path>/``, see :func:`fallback_dir`)::
 
     frames.lock                       flock(2): one process builds, the others wait for it
     frames-<hash16>/                  one store per dataset content (:func:`frames_fingerprint`)
@@ -42,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_file, atomic_write_json, json_default
+from ..paths import user_cache_dir
 from .lerobot import LeRobotDataset
 from .lerobot.schema import IMAGE_DTYPES, image_hwc
 
@@ -51,7 +54,7 @@ DEFAULT_DIR = ".robodual"
 LOCK_NAME = "frames.lock"
 STORE_PREFIX = "frames-"
 
-__all__ = ["FrameColumn", "FrameStore", "frames_fingerprint", "open_frame_store", "store_path"]
+__all__ = ["FrameColumn", "FrameStore", "fallback_dir", "frames_fingerprint", "open_frame_store", "store_path"]
 
 
 def _canonical(obj) -> bytes:
@@ -80,6 +83,23 @@ def store_path(ds: LeRobotDataset, directory: str | os.PathLike | None = None, f
     """Where the store of ``ds`` lives: ``<directory or <dataset>/.robodual>/frames-<hash16>``."""
     parent = Path(directory) if directory is not None else Path(ds.root) / DEFAULT_DIR
     return parent / f"{STORE_PREFIX}{(fingerprint or frames_fingerprint(ds))[:16]}"
+
+
+def fallback_dir(ds: LeRobotDataset) -> Path:
+    """Where the stores of ``ds`` live when its own directory cannot be written:
+    ``<user cache>/frames/<sha256 of the dataset's resolved path, 16 hex>``, one directory per
+    dataset, so that replacing an old store there never touches another dataset's."""
+    key = hashlib.sha256(str(Path(ds.root).resolve()).encode()).hexdigest()[:16]
+    return user_cache_dir("frames", key)
+
+
+def _can_write(parent: Path) -> bool:
+    """Whether stores can be built in ``parent`` (created if missing)."""
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(parent, os.W_OK | os.X_OK)
 
 
 def _file_name(key: str) -> str:
@@ -246,8 +266,9 @@ def open_frame_store(ds: LeRobotDataset, keys: Iterable[str], directory: str | o
     stale or incomplete (see the module). Several processes (torchrun ranks, trainings sharing a
     dataset) may call this at once: one builds each feature, the others wait and then read it.
 
-    ``directory``: where stores live (default ``<dataset>/.robodual``); stores of older versions of
-    the dataset in the default place are removed once the new one is built. ``progress``: show a
+    ``directory``: where stores live (default ``<dataset>/.robodual``, or :func:`fallback_dir` with
+    a warning when the dataset's directory cannot be written); stores of older versions of the
+    dataset in the default place are removed once the new one is built. ``progress``: show a
     progress bar while building (None: when stderr is a terminal).
     """
     keys = list(dict.fromkeys(keys))
@@ -255,7 +276,13 @@ def open_frame_store(ds: LeRobotDataset, keys: Iterable[str], directory: str | o
         if key not in ds.features or ds.features[key]["dtype"] not in IMAGE_DTYPES:
             raise ValueError(f"frame store: {key!r} is not an image or video feature of {ds.root}")
     fingerprint = frames_fingerprint(ds)
+    default = directory is None
     path = store_path(ds, directory, fingerprint)
+    if default and not _can_write(path.parent):
+        fallback = fallback_dir(ds)
+        warnings.warn(f"frame store: {path.parent} cannot be written; keeping the frames of {ds.root} in "
+                      f"{fallback} instead (set frame_store_dir to choose the place)", stacklevel=2)
+        path = store_path(ds, fallback, fingerprint)
     parent = path.parent
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -281,7 +308,7 @@ def open_frame_store(ds: LeRobotDataset, keys: Iterable[str], directory: str | o
             except OSError as e:
                 raise ValueError(f"frame store: writing {key!r} to {path} failed: {e}") from None
             built = True
-        if built and directory is None:  # stores of earlier versions of this dataset
+        if built and default:  # stores of earlier versions of this dataset
             for old in parent.glob(f"{STORE_PREFIX}*"):
                 if old.is_dir() and old != path:
                     shutil.rmtree(old, ignore_errors=True)

@@ -44,6 +44,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..paths import user_cache_dir
 from ..records import SpecialistCondition
 from . import inference as _inference
 from .configuration import SpecialistConfig, scheduler_class_name
@@ -58,11 +59,11 @@ MAX_CACHED_GRAPHS = 32
 
 def graph_cache_dir() -> Path | None:
     """Where exported graphs are kept: $ROBODUAL_GRAPH_CACHE ("" or "off": nowhere), else
-    ~/.cache/robodual/graphs."""
+    <user cache>/graphs (`robodual.paths.user_cache_dir`)."""
     env = os.environ.get("ROBODUAL_GRAPH_CACHE")
     if env is not None:
         return None if env.strip() in ("", "off") else Path(env)
-    return Path("~/.cache/robodual/graphs").expanduser()
+    return user_cache_dir("graphs")
 
 
 def graph_digest(weights: str, key: tuple) -> str:

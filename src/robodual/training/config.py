@@ -63,7 +63,8 @@ class TrainConfig:
             frame store beside the dataset, reused while the dataset is unchanged; a batch reads
             only its frames, so memory does not grow with the dataset) or "memory" (every frame
             decoded into RAM at start). Both give identical batches.
-        frame_store_dir: where the disk frame store lives (None: <dataset>/.robodual).
+        frame_store_dir: where the disk frame store lives (None: <dataset>/.robodual, or the user cache
+            directory when the dataset's directory cannot be written).
         image_size: model input size (None: the preset's for paper, the dataset's otherwise).
         logger: tensorboard, wandb or none.
         device: auto, cpu or cuda.
