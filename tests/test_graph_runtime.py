@@ -188,6 +188,8 @@ def test_auto_takes_the_graph_on_cpu_float32_at_batch_1_and_fast_otherwise():
     assert resolve_inference(model, sched, "auto", bf16) == "fast"
     with pytest.raises(ValueError, match="float32"):
         resolve_inference(model, sched, "ort", bf16)
+    with pytest.raises(ValueError, match="inference='ort' cannot run: .*float32"):  # sample() refuses the same
+        sample(model, sched, bf16, inference="ort")
 
 
 def test_hf_sensor_is_refused_with_the_reason():

@@ -296,9 +296,7 @@ def sample(
     """
     cfg = model.cfg
     if inference == "ort":
-        reason = graph_reason(model, scheduler, cond)
-        if reason is not None:
-            raise ValueError(f"inference='ort' cannot run: {reason}. Use inference='fast' or 'auto'.")
+        resolve_inference(model, scheduler, inference, cond)  # refuses, with the reason, where it cannot run
         x = noise if noise is not None else torch.randn(
             cond.batch_size, cfg.chunk_size, cfg.action_dim, generator=generator, device=cond.proprio.device)
         return _graph.GraphSampler(model, scheduler).sample(cond, x, guidance_scale=guidance_scale,
