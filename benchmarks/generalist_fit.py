@@ -1,6 +1,6 @@
 """How close a generalist's own chunks are to the demonstrations, read from its generalist cache.
 
-    python benchmarks/generalist_fit.py --cache RUN/cache --dataset DATA --generalist GEN_RUN [--json]
+    python benchmarks/generalist_fit.py --cache RUN/cache --dataset DATA --generalist GEN_RUN
 
 The cache holds, for every training frame, the chunk the generalist generated (greedy decoding,
 no teacher forcing) on that frame's images and task string. This sets each chunk against the
