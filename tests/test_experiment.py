@@ -429,6 +429,22 @@ def test_a_stale_stored_result_is_reported_and_rerun_never_reused(tiny, tmp_path
     assert len(store.stale(changed)) == sum(1 for s in plan.steps if s.kind == "eval")
 
 
+@pytest.mark.slow
+def test_results_finished_without_the_store_are_stored_by_the_next_run(tiny, tmp_path):
+    """An evaluation finished in the directory but missing from the store (run with --no-results,
+    or by another config sharing the directory) is stored by the next run, which runs nothing."""
+    from robodual.experiment.store import ResultStore
+
+    cfg_path, root, _ = tiny
+    root = copy_experiment(root, tmp_path / "exp")
+    cfg = load_config(cfg_path)
+    store = ResultStore(tmp_path / "empty-store")
+    res = run_experiment(cfg, root, InlineExecutor(), progress=False, report=False, results=store.root)
+    assert res["ran"] == [] and res["restored"] == []
+    evals = sorted(s.name for s in Plan(cfg).steps if s.kind in ("eval", "bench"))
+    assert sorted(store.entries()) == evals and store.stale(Plan(cfg)) == []
+
+
 def shutil_rmtree(p: Path) -> None:
     import shutil
 

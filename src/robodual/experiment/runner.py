@@ -86,13 +86,16 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
     {"ran": [names], "skipped": [names], "restored": [names]}.
 
     With a result store, stored results of the plan's hashes are restored first (those steps are
-    done), and each evaluation or benchmark is stored as it finishes. Steps run as soon as their
+    done), results finished in `root` but missing from the store are stored, and each evaluation
+    or benchmark is stored as it finishes. Steps run as soon as their
     dependencies are done, at most `executor.max_parallel` at once. A failed step stops the run
     (steps already running finish) with StepFailed."""
     root = Path(root)
     executor = executor or InlineExecutor()
     plan.write(root)
     restored = store.restore(plan, root) if store is not None else []
+    if store is not None:
+        store.save_finished(plan, root)  # results finished here before, with no store or for another config
     rates = Rates(plan, root)
     out = sys.stderr
     if progress:

@@ -112,6 +112,18 @@ class ResultStore:
                 shutil.rmtree(self.root / name, ignore_errors=True)
         return self.root / step.name
 
+    def save_finished(self, plan: Plan, root: Path) -> list[str]:
+        """Store every eval/bench step of `plan` that is done in `root` but not stored under its
+        hash (it ran with no store, or for another config that shares the directory); returns
+        their names. So the store holds every finished result of its config, whoever ran it."""
+        entries = self.entries()
+        saved = []
+        for s in plan.steps:
+            if s.kind in STORED_KINDS and (entries.get(s.name) or {}).get("hash") != s.hash \
+                    and read_done(s.directory(root)) is not None and self.save(s, root) is not None:
+                saved.append(s.name)
+        return saved
+
     def restore(self, plan: Plan, root: Path) -> list[str]:
         """Mark done, in the experiment directory `root`, every eval/bench step of `plan` whose
         result is stored with the same hash (and recorded values that still give it); returns
