@@ -90,6 +90,7 @@ def efficiency_plot(res: dict) -> str | None:
         ax.set_xscale("log")
         ax.set_xticks(sizes)
         ax.set_xticklabels([str(n) for n in sizes])
+        ax.set_xticks([], minor=True)  # a log axis within one decade labels its minor ticks (4x10^0 ...)
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("demos per task")
         ax.set_ylim(0, 105)
