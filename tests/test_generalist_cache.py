@@ -302,3 +302,26 @@ def test_generalist_fingerprint(tmp_path):
         generalist_fingerprint(d / "adapter")
     with pytest.raises(ValueError, match="not a directory"):
         generalist_fingerprint(d / "model.safetensors")
+
+
+def test_generalist_fingerprint_ignores_the_model_card_and_honours_its_pin(tmp_path):
+    d = tmp_path / "gen"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"backend": "tiny"}))
+    (d / "model.safetensors").write_bytes(b"\x00" * 100)
+    fp = generalist_fingerprint(d)
+    (d / "README.md").write_text("# a card\nprose that gets edited")
+    (d / "card.json").write_text(json.dumps({"name": "gen", "generalist_only": {"pc_success": 13.3}}))
+    assert generalist_fingerprint(d) == fp  # the card is not what the generalist computes
+    (d / "card.json").write_text(json.dumps({"fingerprint_pin": {"files": fp, "fingerprint": "sha256:old"}}))
+    assert generalist_fingerprint(d) == "sha256:old"
+    (d / "model.safetensors").write_bytes(b"\x00" * 99 + b"\x01")  # new weights: the pin no longer applies
+    assert generalist_fingerprint(d) not in (fp, "sha256:old")
+
+
+def test_shipped_generalist_keeps_the_fingerprint_its_results_were_recorded_under():
+    from robodual.policies.shipped import shipped_policy_dir
+
+    # experiments/results/*/ hash their fine-tuning steps with it; a new value would stale them all
+    assert generalist_fingerprint(shipped_policy_dir("tiny-mt50")) == (
+        "sha256:e4610293701beb2c16fe911655a8606844a6a7135ee7d4222c2e84c5dddc9a69")

@@ -16,9 +16,10 @@ import shutil
 from functools import lru_cache
 from pathlib import Path
 
+from ..generalist.fingerprint import MODEL_CARD_FILES
+
 SHIPPED_DIR = Path(__file__).resolve().parent / "shipped"
-CARD_JSON = "card.json"
-CARD_MD = "README.md"
+CARD_JSON, CARD_MD = MODEL_CARD_FILES  # never part of a generalist's fingerprint
 
 
 def shipped_names(root: Path | None = None) -> list[str]:
