@@ -140,6 +140,24 @@ def test_a_changed_default_changes_the_hash_of_every_step_it_affects_and_no_othe
     assert {(s.kind, s.title): s.hash for s in Plan(parse_config(raw)).steps} != before
 
 
+def test_a_trainer_field_added_at_its_neutral_value_keeps_every_hash():
+    """first_step_weight arrived after results were stored: at 1 (what training computed before it
+    existed) every hash is what it was, stated or not; any other value moves that generalist and
+    what reads it."""
+    def hashes(raw) -> dict[tuple[str, str], str]:
+        return {(s.kind, s.title): s.hash for s in Plan(parse_config(raw)).steps}
+
+    raw = _raw()
+    before = hashes(raw)
+    gen = next(p for p in raw["policy"] if p["kind"] == "generalist")
+    gen["train"]["first_step_weight"] = 1.0
+    assert hashes(raw) == before
+    gen["train"]["first_step_weight"] = 8.0
+    changed = {k for k, h in hashes(raw).items() if before.get(k) != h}
+    assert {k[0] for k in changed} >= {"train_generalist"}
+    assert not any(k[0] in ("collect", "subset") for k in changed)
+
+
 def test_an_eval_default_changes_the_eval_hashes_only(monkeypatch):
     import robodual.evaluation.config as ec
 

@@ -128,6 +128,44 @@ def test_first_step_accuracy_scores_the_chunks_first_action_only(model):
                                    "actions": acts})[1]) == {"token_accuracy", "first_step_accuracy"}
 
 
+def test_first_step_weight_weighs_the_first_steps_tokens_in_the_loss(model):
+    """The loss is a weighted mean of the per-token cross-entropy: weight w on the first action
+    step's tokens, 1 on the rest (separators included); w = 1 is the plain loss."""
+    import torch.nn.functional as F
+
+    imgs = {CAM: torch.as_tensor(images()[CAM])}
+    texts = ["push the block", "open the drawer"]
+    states, mask = model.encode_text(texts)
+    acts = torch.rand(2, 3, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    with torch.no_grad():
+        plain = model(imgs, states, mask, acts)
+        weighted = model(imgs, states, mask, acts, first_step_weight=4.0)
+        prefix, valid = model.embed_prompt(imgs, states, mask)
+        ids, lm = model.target_tokens(acts)
+        P = prefix.shape[1]
+        x = torch.cat([prefix, model.embed(ids[:, :-1]) + model.pos[:, P: P + ids.shape[1] - 1]], 1)
+        kv = torch.cat([valid, torch.ones_like(ids[:, :-1], dtype=torch.bool)], 1)
+        ce = F.cross_entropy(model.run(x, kv)[0][:, P - 1:].transpose(1, 2), ids, reduction="none")
+    w = torch.ones_like(ce)
+    w[:, :4] = 4.0
+    assert float(plain) == pytest.approx(float(ce.mean()), rel=1e-5)
+    assert float(weighted) == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-5)
+    assert float(weighted) != pytest.approx(float(plain))
+    batch = {"images": imgs, "instructions": texts, "actions": acts}
+    with torch.no_grad():
+        assert float(model.compute_loss({**batch, "first_step_weight": 4.0})[0]) == pytest.approx(float(weighted))
+
+
+@pytest.mark.parametrize("value,match", [(0, r"first_step_weight.*\(0, 100\]"), (-1, "first_step_weight"),
+                                         ("2", "first_step_weight")])
+def test_first_step_weight_is_validated(tmp_path, value, match):
+    with pytest.raises(ValueError, match=match):
+        GeneralistTrainConfig(dataset=str(tmp_path), out=str(tmp_path / "o"), first_step_weight=value)
+    with pytest.raises(ValueError, match="first_step_weight.*backend hf"):
+        GeneralistTrainConfig(dataset=str(tmp_path), out=str(tmp_path / "o"), backend="hf", model_path="m",
+                              first_step_weight=2.0)
+
+
 def test_latent_layer_selects_a_hidden_state():
     torch.manual_seed(0)
     a = TinyGeneralist(tiny_config(latent_layer=-1)).eval()

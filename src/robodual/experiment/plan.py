@@ -39,6 +39,10 @@ STEP_VERSIONS = {"collect": 2, "subset": 2, "train_generalist": 2, "cache": 2, "
 HOW_TO_RUN = frozenset({"dataset", "out", "policy", "generalist", "cache", "init_from", "device", "threads",
                         "num_envs", "logger", "frame_store", "frame_store_dir", "log_every", "save_every",
                         "keep_checkpoints", "progress", "resume", "inference", "video_size", "video_camera"})
+#: Trainer fields added after results were first stored, at the value that computes what was
+#: computed before they existed: left out of a hash at that value, so that adding one stales no
+#: stored result; set to anything else, they count. (A field whose default changes is never here.)
+NEUTRAL_ADDITIONS = {"first_step_weight": 1.0}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"
@@ -95,7 +99,8 @@ def resolved_training(train, cameras: list[str], image_size: int, pretrained: bo
     a fine-tuned generalist keeps its pretrained config, which the pretraining step's hash covers)."""
     from ..training.config import GeneralistTrainConfig
 
-    out = {"train": _what(asdict(train))}
+    values = {k: v for k, v in asdict(train).items() if not (k in NEUTRAL_ADDITIONS and v == NEUTRAL_ADDITIONS[k])}
+    out = {"train": _what(values)}
     if pretrained:
         return out
     keys = [f"observation.images.{c}" for c in (train.cameras or cameras)]  # the run's own, else the data's

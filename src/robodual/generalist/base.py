@@ -36,7 +36,8 @@ class Generalist(nn.Module, abc.ABC):
         """Next-token cross-entropy on the action tokens only (teacher forcing on ground truth).
 
         batch: "images" (key -> (B, ...)), "instructions" (B strings), "actions" (B, k_g, A)
-        normalised, "action_mask" (B, k_g) True for real (not padded) steps. `model`: the module to
+        normalised, "action_mask" (B, k_g) True for real (not padded) steps, and optionally
+        "first_step_weight" (a float: the loss weight of the chunk's first step). `model`: the module to
         call for the forward pass (this one, or a DistributedDataParallel wrapper of it).
         Returns the loss and metrics (at least "token_accuracy").
         """

@@ -240,7 +240,7 @@ class TinyGeneralist(Generalist):
 
     def forward(
         self, images: dict, text_states: torch.Tensor, text_mask: torch.Tensor, actions: torch.Tensor,
-        action_mask: torch.Tensor | None = None, return_accuracy: bool = False,
+        action_mask: torch.Tensor | None = None, return_accuracy: bool = False, first_step_weight: float = 1.0,
     ):
         """Teacher-forced loss (the module call, so that DDP sees it). With `return_accuracy`, also
         {"token_accuracy": greedy argmax over the action ids on the real action tokens,
@@ -248,7 +248,8 @@ class TinyGeneralist(Generalist):
         each step the demonstration's previous one, and consecutive actions are alike, so a model
         that copies the previous step scores a high token accuracy while decoding its own chunks
         badly; the first step has nothing to copy, and says how well the image and instruction
-        are read."""
+        are read. `first_step_weight` weighs the first step's tokens in the loss (the mean is over
+        the weights)."""
         prefix, valid = self.embed_prompt(images, text_states, text_mask)
         ids, lm = self.target_tokens(actions, action_mask)
         P, D = prefix.shape[1], ids.shape[1]
@@ -257,7 +258,10 @@ class TinyGeneralist(Generalist):
         kv = torch.cat([valid, torch.ones_like(ids[:, :-1], dtype=torch.bool)], 1)
         logits = self.run(x, kv)[0][:, P - 1:]  # position P-1 (BOS) predicts the first decoded token
         ce = F.cross_entropy(logits.float().reshape(-1, self.vocab_size), ids.reshape(-1), reduction="none")
-        w = lm.reshape(-1).float()
+        w = lm.float()
+        if first_step_weight != 1:
+            w[:, : self.config.action_dim] *= first_step_weight
+        w = w.reshape(-1)
         loss = (ce * w).sum() / w.sum().clamp_min(1.0)
         if not return_accuracy:
             return loss
@@ -274,7 +278,8 @@ class TinyGeneralist(Generalist):
         """See `Generalist.compute_loss`; the instruction goes through the frozen text encoder."""
         states, mask = self.encode_text(batch["instructions"])
         return (model or self)(batch["images"], states, mask, batch["actions"].to(self.device),
-                               batch.get("action_mask"), return_accuracy=True)
+                               batch.get("action_mask"), return_accuracy=True,
+                               first_step_weight=batch.get("first_step_weight", 1.0))
 
     # --- inference ----------------------------------------------------------------------------
     @torch.no_grad()

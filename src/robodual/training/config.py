@@ -267,6 +267,10 @@ class GeneralistTrainConfig(TrainConfig):
             cameras (`cameras`, or all the dataset's), and each sample fills it from a camera
             drawn uniformly from all of them: pretraining on several views, so that no one
             camera is the only one the generalist knows.
+        first_step_weight: weight of the chunk's first action step in the next-token loss
+            (every other token weighs 1; 1: the plain loss, the paper's). Teacher forcing shows
+            each later step the demonstration's previous one, which it can copy; the first step
+            has nothing to copy and is what the robot executes first. tiny backend only.
     """
 
     batch_size: int = 32
@@ -277,11 +281,16 @@ class GeneralistTrainConfig(TrainConfig):
     chunk_size: int | None = None
     init_from: str | None = None
     camera_pool: bool = False
+    first_step_weight: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check(self.backend in ("tiny", "hf"), "backend", "tiny or hf", self.backend)
         _check(isinstance(self.camera_pool, bool), "camera_pool", "true or false", self.camera_pool)
+        _check(_is_num(self.first_step_weight) and 0 < self.first_step_weight <= 100, "first_step_weight",
+               "a number in (0, 100]", self.first_step_weight)
+        _check(self.first_step_weight == 1 or self.backend == "tiny", "first_step_weight",
+               "1 with backend hf (only the tiny backend weights the first step)", self.first_step_weight)
         _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from.strip() != ""),
                "init_from", "a generalist run or policy directory", self.init_from)
         if self.init_from is not None:

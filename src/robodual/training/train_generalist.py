@@ -151,6 +151,7 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
             "instructions": instructions,
             "actions": policy.action_stats.normalize(torch.as_tensor(b["actions"], device=device)),
             "action_mask": torch.as_tensor(b["action_mask"], device=device),
+            **({"first_step_weight": float(tc.first_step_weight)} if tc.first_step_weight != 1 else {}),
         }
 
     return TrainTask(
