@@ -381,3 +381,33 @@ def test_fine_tuning_maps_another_camera_and_image_size_onto_the_view_slot(datas
     with pytest.raises(ValueError, match=r"1 view slot\(s\).*2 camera\(s\).*--cameras"):
         tg.build_task(GeneralistTrainConfig(dataset=str(two), out=str(tmp_path / "x"), steps=1, logger="none",
                                             init_from=str(pre)), torch.device("cpu"))
+
+
+def test_generalist_fit_decodes_what_its_cache_holds(dataset, tmp_path):
+    """benchmarks/generalist_fit.py: decoding the frames itself gives the errors it reads from a
+    cache of the same generalist (both greedy, on the task string), per step and per dimension,
+    with steps past an episode's end left out."""
+    import importlib.util
+    from pathlib import Path
+
+    from robodual.generalist.fingerprint import generalist_fingerprint
+    from robodual.training.cache_generalist import cache_generalist
+
+    spec = importlib.util.spec_from_file_location(
+        "generalist_fit", Path(__file__).resolve().parents[1] / "benchmarks" / "generalist_fit.py")
+    gf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gf)
+    tg.train_generalist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
+    gdir = tmp_path / "run" / "checkpoints" / "step-0000002" / "pretrained_model"
+    cache_generalist(GeneralistPolicy.from_pretrained(gdir).generalist, generalist_fingerprint(gdir), dataset,
+                     tmp_path / "cache", batch_size=8, progress=False, phrasings="task")
+    n = len(LeRobotDataset(dataset).load_columns(["episode_index"])["episode_index"])
+    decoded = gf.fit(str(dataset), str(gdir), frames=10_000, batch_size=7)
+    cached = gf.fit(str(dataset), str(gdir), cache_dir=str(tmp_path / "cache"))
+    assert decoded["frames"] == cached["frames"] == n
+    for key in ("mean_abs_error", "first_step_abs_error"):
+        assert decoded[key] == pytest.approx(cached[key], abs=1e-5)
+    assert decoded["per_step_abs_error"] == pytest.approx(cached["per_step_abs_error"], abs=1e-4)
+    assert len(decoded["first_step_abs_error_per_dim"]) == 4 and 0 <= decoded["mean_abs_error"] <= 2
+    assert set(decoded["teacher_forced"]) == {"token_accuracy", "first_step_accuracy"} and not cached["teacher_forced"]
+    assert sum(t["frames"] for t in decoded["per_task"].values()) == n
