@@ -318,6 +318,38 @@ def test_fine_tuning_starts_from_the_pretrained_weights_and_keeps_its_statistics
     assert moved  # and training changed them
 
 
+def test_init_reset_starts_the_named_parts_from_a_fresh_models_weights(dataset, tmp_path):
+    pre = tg.train_generalist(cfg(dataset, tmp_path / "pre", steps=4), progress=False)
+    base = GeneralistPolicy.from_pretrained(pre).generalist.state_dict()
+    fresh = tg.build_task(cfg(dataset, tmp_path / "scratch", steps=1), torch.device("cpu")).model.state_dict()
+    tc = GeneralistTrainConfig(dataset=str(dataset), out=str(tmp_path / "ft"), steps=1, batch_size=4, logger="none",
+                               init_from=str(pre), init_reset=["vision"])
+    task = tg.build_task(tc, torch.device("cpu"))
+    start = task.model.state_dict()
+    vision = [k for k in start if k.startswith(("vision.", "vision_proj."))]
+    assert vision and len(vision) < len(start)
+    for k, v in start.items():  # the vision is what a run from scratch starts with, the rest pretrained
+        torch.testing.assert_close(v, fresh[k] if k in vision else base[k], rtol=0, atol=0, msg=k)
+    assert not torch.equal(fresh["head.weight"], base["head.weight"])  # so the check above can tell them apart
+    assert task.policy.extra["init_reset"] == ["vision"]
+    n = task.model.reinitialize(["text", "decoder"])
+    assert n == sum(v.numel() for k, v in start.items() if k not in vision)
+    with pytest.raises(ValueError, match="unknown module group"):
+        task.model.reinitialize(["eyes"])
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"init_reset": ["vision"]}, "init_reset must be unset without init_from"),
+    ({"init_from": "x", "init_reset": ["eyes"]}, r"init_reset must be a non-empty list of distinct groups"),
+    ({"init_from": "x", "init_reset": []}, "init_reset must be a non-empty list"),
+    ({"init_from": "x", "init_reset": ["text", "text"]}, "init_reset must be a non-empty list"),
+    ({"init_from": "x", "init_reset": ["vision"], "backend": "hf"}, "init_reset must be unset with backend hf"),
+])
+def test_init_reset_is_validated(tmp_path, kw, match):
+    with pytest.raises(ValueError, match=match):
+        GeneralistTrainConfig(dataset=str(tmp_path), out=str(tmp_path / "o"), **kw)
+
+
 def test_fine_tuning_refuses_what_does_not_fit_the_pretrained_generalist(dataset, tmp_path):
     tg.train_generalist(cfg(dataset, tmp_path / "pre", steps=2), progress=False)
 

@@ -42,7 +42,7 @@ HOW_TO_RUN = frozenset({"dataset", "out", "policy", "generalist", "cache", "init
 #: Trainer fields added after results were first stored, at the value that computes what was
 #: computed before they existed: left out of a hash at that value, so that adding one stales no
 #: stored result; set to anything else, they count. (A field whose default changes is never here.)
-NEUTRAL_ADDITIONS = {"first_step_weight": 1.0}
+NEUTRAL_ADDITIONS = {"first_step_weight": 1.0, "init_reset": None}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"

@@ -38,6 +38,9 @@ WEIGHTS_NAME = "model.safetensors"
 PAD_ID, BOS_ID, SEP_ID = 0, 1, 2
 N_SPECIAL = 3
 KV = tuple[torch.Tensor, torch.Tensor]
+#: The parts of the model `TinyGeneralist.reinitialize` can give fresh weights, by name.
+MODULE_GROUPS = {"vision": ("vision", "vision_proj"), "text": ("text_proj",),
+                 "decoder": ("embed", "pos", "blocks", "norm", "head")}
 
 
 def prepare_images(images: dict, keys: list[str], size: int, device: torch.device) -> list[torch.Tensor]:
@@ -325,6 +328,23 @@ class TinyGeneralist(Generalist):
                                                                 device=ids.device)], 1)
         self.last_token_ids = ids
         return GeneralistOutput(actions=actions.float(), latents=latents.float(), latents_mask=latents_mask)
+
+    def reinitialize(self, groups: list[str], seed: int = 0) -> int:
+        """Give the `MODULE_GROUPS` named in `groups` the weights a fresh model of this config gets
+        from `seed` (fine-tuning a pretrained generalist with some of its parts started anew);
+        returns the number of parameters replaced."""
+        unknown = sorted(set(groups) - set(MODULE_GROUPS))
+        if unknown:
+            raise ValueError(f"unknown module group(s) {unknown}; the groups are {sorted(MODULE_GROUPS)}")
+        prefixes = tuple(p for g in groups for p in MODULE_GROUPS[g])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            fresh = type(self)(self.config).state_dict()
+        own = self.state_dict()
+        replaced = {k: fresh[k].to(own[k].device, own[k].dtype) for k in own
+                    if any(k == p or k.startswith(p + ".") for p in prefixes)}
+        self.load_state_dict({**own, **replaced})
+        return sum(v.numel() for v in replaced.values())
 
     # --- persistence (the policy directory belongs to GeneralistPolicy) ----------------------
     def save_weights(self, directory: Path, state_dict: dict[str, torch.Tensor] | None = None) -> dict:

@@ -271,6 +271,11 @@ class GeneralistTrainConfig(TrainConfig):
             (every other token weighs 1; 1: the plain loss, the paper's). Teacher forcing shows
             each later step the demonstration's previous one, which it can copy; the first step
             has nothing to copy and is what the robot executes first. tiny backend only.
+        init_reset: with init_from, parts of the starting generalist given fresh weights before
+            fine-tuning, from "vision" (the image encoders and their projection), "text" (the
+            instruction projection) and "decoder" (token and position embeddings, the
+            transformer, the output head); the rest keeps the pretrained weights (None: none,
+            every weight is the checkpoint's). tiny backend only.
     """
 
     batch_size: int = 32
@@ -282,6 +287,7 @@ class GeneralistTrainConfig(TrainConfig):
     init_from: str | None = None
     camera_pool: bool = False
     first_step_weight: float = 1.0
+    init_reset: list[str] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -293,6 +299,15 @@ class GeneralistTrainConfig(TrainConfig):
                "1 with backend hf (only the tiny backend weights the first step)", self.first_step_weight)
         _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from.strip() != ""),
                "init_from", "a generalist run or policy directory", self.init_from)
+        if self.init_reset is not None:
+            groups = ("vision", "text", "decoder")
+            _check(isinstance(self.init_reset, list) and bool(self.init_reset)
+                   and all(g in groups for g in self.init_reset) and len(set(self.init_reset)) == len(self.init_reset),
+                   "init_reset", f"a non-empty list of distinct groups from {list(groups)}", self.init_reset)
+            _check(self.init_from is not None, "init_reset", "unset without init_from (a fresh model is all fresh)",
+                   self.init_reset)
+            _check(self.backend == "tiny", "init_reset", "unset with backend hf (only the tiny backend's parts are "
+                   "re-initialised)", self.init_reset)
         if self.init_from is not None:
             for name in ("model_path", "chunk_size", "lora_rank"):
                 _check(getattr(self, name) is None, name, "unset with init_from (the checkpoint's config is kept)",

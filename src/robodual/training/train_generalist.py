@@ -97,6 +97,9 @@ def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.devi
                          " (the dataset's images are resized to it; leave image_size unset)")
     base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from),
                       augmentation=tc.augmentation)
+    if tc.init_reset:  # those parts start from a fresh model's weights (seeded: the same every run)
+        base.generalist.reinitialize(tc.init_reset, seed=tc.seed)
+        base.extra["init_reset"] = list(tc.init_reset)
     if camera_map:
         base.extra["camera_map"] = camera_map
     base.generalist.train()
