@@ -86,6 +86,12 @@ class GeneralistConfig:
         return target(**d)
 
 
+#: The parts of a tiny generalist that fine-tuning can start from fresh weights
+#: (`GeneralistTrainConfig.init_reset`, `TinyGeneralist.reinitialize`): name -> module prefixes.
+TINY_MODULE_GROUPS = {"vision": ("vision", "vision_proj"), "text": ("text_proj",),
+                      "decoder": ("embed", "pos", "blocks", "norm", "head")}
+
+
 @dataclass
 class TinyGeneralistConfig(GeneralistConfig):
     """The `tiny` backend: a small VLA trained from scratch (a CPU trains it in minutes). Its

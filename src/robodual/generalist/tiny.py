@@ -32,15 +32,12 @@ from ..specialist.configuration import SensorConfig
 from ..specialist.modeling import ViTEncoder
 from .action_tokenizer import ActionTokenizer
 from .base import Generalist
-from .configuration import TinyGeneralistConfig
+from .configuration import TINY_MODULE_GROUPS, TinyGeneralistConfig
 
 WEIGHTS_NAME = "model.safetensors"
 PAD_ID, BOS_ID, SEP_ID = 0, 1, 2
 N_SPECIAL = 3
 KV = tuple[torch.Tensor, torch.Tensor]
-#: The parts of the model `TinyGeneralist.reinitialize` can give fresh weights, by name.
-MODULE_GROUPS = {"vision": ("vision", "vision_proj"), "text": ("text_proj",),
-                 "decoder": ("embed", "pos", "blocks", "norm", "head")}
 
 
 def prepare_images(images: dict, keys: list[str], size: int, device: torch.device) -> list[torch.Tensor]:
@@ -330,13 +327,13 @@ class TinyGeneralist(Generalist):
         return GeneralistOutput(actions=actions.float(), latents=latents.float(), latents_mask=latents_mask)
 
     def reinitialize(self, groups: list[str], seed: int = 0) -> int:
-        """Give the `MODULE_GROUPS` named in `groups` the weights a fresh model of this config gets
+        """Give the `TINY_MODULE_GROUPS` named in `groups` the weights a fresh model of this config gets
         from `seed` (fine-tuning a pretrained generalist with some of its parts started anew);
         returns the number of parameters replaced."""
-        unknown = sorted(set(groups) - set(MODULE_GROUPS))
+        unknown = sorted(set(groups) - set(TINY_MODULE_GROUPS))
         if unknown:
-            raise ValueError(f"unknown module group(s) {unknown}; the groups are {sorted(MODULE_GROUPS)}")
-        prefixes = tuple(p for g in groups for p in MODULE_GROUPS[g])
+            raise ValueError(f"unknown module group(s) {unknown}; the groups are {sorted(TINY_MODULE_GROUPS)}")
+        prefixes = tuple(p for g in groups for p in TINY_MODULE_GROUPS[g])
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             fresh = type(self)(self.config).state_dict()

@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from ..generalist.configuration import TINY_MODULE_GROUPS
+
 
 def _check(ok: bool, name: str, expected: str, value: Any) -> None:
     if not ok:
@@ -300,7 +302,7 @@ class GeneralistTrainConfig(TrainConfig):
         _check(self.init_from is None or (isinstance(self.init_from, str) and self.init_from.strip() != ""),
                "init_from", "a generalist run or policy directory", self.init_from)
         if self.init_reset is not None:
-            groups = ("vision", "text", "decoder")
+            groups = tuple(TINY_MODULE_GROUPS)
             _check(isinstance(self.init_reset, list) and bool(self.init_reset)
                    and all(g in groups for g in self.init_reset) and len(set(self.init_reset)) == len(self.init_reset),
                    "init_reset", f"a non-empty list of distinct groups from {list(groups)}", self.init_reset)
