@@ -7,7 +7,7 @@ import json
 import pytest
 
 from robodual.policies import from_pretrained, shipped
-from robodual.pretrain import PretrainPlan, export_resume_state, pretraining_tasks, run_pretrain
+from robodual.pretrain import RECIPES, PretrainPlan, export_resume_state, pretraining_tasks, run_pretrain
 
 TINY = {"width": 32, "layers": 1, "heads": 2, "vision_layers": 1, "patch_size": 8, "text_max_tokens": 8}
 
@@ -15,7 +15,7 @@ TINY = {"width": 32, "layers": 1, "heads": 2, "vision_layers": 1, "patch_size": 
 def plan(**kw) -> PretrainPlan:
     d = dict(name="tiny-test", survey_tasks=["reach", "drawer-open"], survey_seeds=1, held_out=["drawer-open"],
              cameras=["topview", "corner2"], image_size=32, episodes=1, steps=2, batch_size=4, save_every=1,
-             overrides=dict(TINY), eval_tasks=["reach", "drawer-open"], eval_episodes=1, eval_max_steps=4)
+             color_jitter=0.5, overrides=dict(TINY), eval_tasks=["reach", "drawer-open"], eval_episodes=1, eval_max_steps=4)
     return PretrainPlan(**{**d, **kw})
 
 
@@ -25,6 +25,20 @@ def test_held_out_and_failing_tasks_are_left_out_with_their_reason():
     kept, left = pretraining_tasks(PretrainPlan(), survey)
     assert kept == ["a"] and left == {"b": "expert succeeds on 7/10 survey seeds",
                                       "drawer-open": "held out (a target task)"}
+
+
+def test_each_named_recipe_ships_under_its_own_name():
+    assert RECIPES["tiny-mt50"] == PretrainPlan()  # the shipped generalist's recipe is the default plan
+    assert all(p.name == name for name, p in RECIPES.items())
+    assert RECIPES["tiny-mt50-cj"].color_jitter == 1.0 and PretrainPlan().color_jitter == 0.0
+
+
+def test_an_unknown_recipe_lists_the_named_ones(capsys):
+    from robodual.cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", "generalist", "--recipe", "nope"])
+    assert e.value.code == 2 and "'tiny-mt50', 'tiny-mt50-cj'" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -40,8 +54,11 @@ def test_the_recipe_ships_a_generalist_with_its_card_and_a_new_machine_resumes_i
     card = json.loads((store / "tiny-test" / "card.json").read_text())
     assert card["data"]["held_out_tasks"] == ["drawer-open"] and card["data"]["cameras"] == ["topview", "corner2"]
     assert card["training"]["steps"] == 2 and card["machine"]["cpu"]
+    assert card["training"]["color_jitter"] == 0.5  # the plan's augmentation reaches the training run
+    assert json.loads((out / "generalist" / "train_config.json").read_text())["color_jitter"] == 0.5
     text = (store / "tiny-test" / "README.md").read_text()
-    assert "Held out" in text and "| reach | " in text and "robodual pretrain generalist" in text
+    assert "Held out" in text and "| reach | " in text and "robodual pretrain generalist --threads 1 --recipe tiny-test" in text
+    assert "colour jitter 0.5" in text
     # running the recipe again changes nothing of the finished training
     before = (out / "generalist" / "train_summary.json").read_text()
     run_pretrain(out, plan(), threads=1, stages=("survey", "collect", "train"))

@@ -55,6 +55,8 @@ class PretrainPlan:
         episodes: successful demonstrations per pretraining task.
         seed_start: first collection seed (apart from the target tasks' 0... and evaluation's 100000...).
         steps, batch_size, lr, save_every: the generalist's training.
+        color_jitter: train-time colour jitter of the generalist's images (`TrainConfig.color_jitter`;
+            0: off, as `tiny-mt50` was trained).
         overrides: `TinyGeneralistConfig` fields (the model's size).
         eval_tasks: pretraining tasks the card evaluates the generalist alone on.
         eval_episodes: episodes per evaluated task, seeds from `eval_seed_start`.
@@ -76,6 +78,7 @@ class PretrainPlan:
     batch_size: int = 64
     lr: float = 1e-3
     save_every: int = 500
+    color_jitter: float = 0.0
     overrides: dict = field(default_factory=dict)
     eval_tasks: list[str] = field(default_factory=lambda: [
         "button-press", "coffee-button", "plate-slide", "reach", "faucet-open", "faucet-close",
@@ -84,6 +87,17 @@ class PretrainPlan:
     eval_seed_start: int = 100_000
     eval_max_steps: int = 300
     eval_num_envs: int = 4  # how the evaluation runs (the same episodes at any number)
+
+
+#: The named recipes of `robodual pretrain generalist --recipe NAME`, each into its own directory.
+#: `tiny-mt50` is the shipped one. `tiny-mt50-cj` is the same with colour jitter on the
+#: generalist's images: fine-tuned on new tasks, `tiny-mt50`'s pretrained vision encoder is the
+#: part that does not transfer (docs/experiments.md), and colour jitter is what made the
+#: specialist's encoder hold on scenes it never saw (docs/generalization.md).
+RECIPES: dict[str, PretrainPlan] = {
+    "tiny-mt50": PretrainPlan(),
+    "tiny-mt50-cj": PretrainPlan(name="tiny-mt50-cj", color_jitter=1.0),
+}
 
 
 def survey_experts(tasks: list[str], seeds: list[int], max_episode_steps: int = 500) -> dict:
@@ -235,7 +249,7 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
     t = time.perf_counter()
     tc = GeneralistTrainConfig(dataset=str(data), out=str(run), backend="tiny", steps=plan.steps,
                                batch_size=plan.batch_size, lr=plan.lr, save_every=plan.save_every,
-                               keep_checkpoints=1, camera_pool=True, threads=threads,
+                               keep_checkpoints=1, camera_pool=True, threads=threads, color_jitter=plan.color_jitter,
                                overrides=dict(plan.overrides))
     final = run / "checkpoints" / f"step-{plan.steps:07d}" / "pretrained_model"
     finished = run / "train_summary.json"
@@ -302,7 +316,7 @@ def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
         },
         "training": {
             "steps": train["steps"], "batch_size": plan.batch_size, "lr": plan.lr,
-            "camera_pool": True, "model": train.get("params"),
+            "camera_pool": True, "color_jitter": plan.color_jitter, "model": train.get("params"),
             "final_loss": train.get("final_loss"), "final_token_accuracy": train.get("final_token_accuracy"),
             "samples_per_s": train.get("samples_per_s"),
             "wall_s": summary.get("times_s", {}).get("train_s"),
@@ -313,7 +327,8 @@ def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
         "generalist_only": summary.get("eval"),
         "eval_view": f"{plan.cameras[0]} {plan.image_size} px, at most {plan.eval_max_steps} steps, a new chunk every "
                      f"{gcfg['chunk_size']} steps",
-        "reproduce": "robodual pretrain generalist --threads 1",
+        "reproduce": "robodual pretrain generalist --threads 1"
+                     + ("" if plan.name == "tiny-mt50" else f" --recipe {plan.name}"),
     }
 
 
@@ -324,6 +339,7 @@ def card_markdown(card: dict) -> str:
     rows = "\n".join(f"| {task} | {k}/{n} |" for task, (k, n) in (ev.get("per_task_successes") or {}).items())
     left = "\n".join(f"- `{task}`: {why}" for task, why in d["left_out"].items())
     wall = f"{t['wall_s'] / 3600:.1f} h" if t.get("wall_s") else "not recorded"
+    jitter = f", colour jitter {t['color_jitter']:g} on its images" if t.get("color_jitter") else ""
     return f"""# {card['name']}: a tiny VLA generalist pretrained on {len(d['tasks'])} Meta-World tasks
 
 A `tiny`-backend generalist (a small ViT per view slot, a frozen all-MiniLM-L6-v2 instruction
@@ -346,7 +362,7 @@ Left out, and why:
 {left}
 
 ## Training
-{t['steps']} steps of batch {t['batch_size']}, AdamW lr {t['lr']} (cosine), next-token loss on the action tokens;
+{t['steps']} steps of batch {t['batch_size']}, AdamW lr {t['lr']} (cosine), next-token loss on the action tokens{jitter};
 final training-batch loss {t['final_loss']:.3f}, token accuracy {acc:.3f}; {t['samples_per_s']} samples/s.
 Wall time {wall} on {m['cpu']}, {m['threads']} torch thread(s) for training, no accelerator (torch {m['torch']}).
 

@@ -194,9 +194,9 @@ def cmd_quickstart(a: argparse.Namespace) -> None:
 def cmd_pretrain_generalist(a: argparse.Namespace) -> None:
     from dataclasses import replace
 
-    from ..pretrain import DEFAULT_ROOT, RESUME_ROOT, PretrainPlan, export_resume_state, run_pretrain
+    from ..pretrain import DEFAULT_ROOT, RECIPES, RESUME_ROOT, export_resume_state, run_pretrain
 
-    plan = PretrainPlan()
+    plan = RECIPES[a.recipe]
     if a.steps is not None:
         plan = replace(plan, steps=a.steps)
     out = a.out or str(DEFAULT_ROOT / plan.name)
@@ -289,10 +289,15 @@ def _add_quickstart(sub) -> None:
 
 def _add_pretrain(sub) -> None:
     """`robodual pretrain`."""
+    from ..pretrain import RECIPES
+
     pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipe of tiny-mt50)")
     prsub = pr.add_subparsers(dest="what", required=True, parser_class=_Parser)
     pg = prsub.add_parser("generalist", help="survey the Meta-World experts, collect every task but the held-out "
                                              "ones from several cameras, train the tiny generalist, evaluate it")
+    pg.add_argument("--recipe", choices=list(RECIPES), default="tiny-mt50",
+                    help="the recipe, named after the generalist it ships (robodual.pretrain.RECIPES): tiny-mt50, "
+                         "the shipped one; tiny-mt50-cj, the same with colour jitter on its images")
     pg.add_argument("--out", default=None, help="the recipe's directory (default: ~/.cache/robodual/pretrain/<name>, "
                                                 "outside the work tree); every stage resumes there")
     pg.add_argument("--threads", type=int, default=None)
