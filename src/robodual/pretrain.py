@@ -94,8 +94,9 @@ class PretrainPlan:
 #: generalist's images: fine-tuned on new tasks, `tiny-mt50`'s pretrained vision encoder is the
 #: part that does not transfer (docs/experiments.md), and colour jitter is what made the
 #: specialist's encoder hold on scenes it never saw (docs/generalization.md).
+DEFAULT_RECIPE = "tiny-mt50"
 RECIPES: dict[str, PretrainPlan] = {
-    "tiny-mt50": PretrainPlan(),
+    DEFAULT_RECIPE: PretrainPlan(),
     "tiny-mt50-cj": PretrainPlan(name="tiny-mt50-cj", color_jitter=1.0),
 }
 
@@ -328,7 +329,7 @@ def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
         "eval_view": f"{plan.cameras[0]} {plan.image_size} px, at most {plan.eval_max_steps} steps, a new chunk every "
                      f"{gcfg['chunk_size']} steps",
         "reproduce": "robodual pretrain generalist --threads 1"
-                     + ("" if plan.name == "tiny-mt50" else f" --recipe {plan.name}"),
+                     + ("" if plan.name == DEFAULT_RECIPE else f" --recipe {plan.name}"),
     }
 
 

@@ -289,13 +289,13 @@ def _add_quickstart(sub) -> None:
 
 def _add_pretrain(sub) -> None:
     """`robodual pretrain`."""
-    from ..pretrain import RECIPES
+    from ..pretrain import DEFAULT_RECIPE, RECIPES
 
     pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipe of tiny-mt50)")
     prsub = pr.add_subparsers(dest="what", required=True, parser_class=_Parser)
     pg = prsub.add_parser("generalist", help="survey the Meta-World experts, collect every task but the held-out "
                                              "ones from several cameras, train the tiny generalist, evaluate it")
-    pg.add_argument("--recipe", choices=list(RECIPES), default="tiny-mt50",
+    pg.add_argument("--recipe", choices=list(RECIPES), default=DEFAULT_RECIPE,
                     help="the recipe, named after the generalist it ships (robodual.pretrain.RECIPES): tiny-mt50, "
                          "the shipped one; tiny-mt50-cj, the same with colour jitter on its images")
     pg.add_argument("--out", default=None, help="the recipe's directory (default: ~/.cache/robodual/pretrain/<name>, "
