@@ -31,6 +31,7 @@ def test_each_named_recipe_ships_under_its_own_name():
     assert RECIPES["tiny-mt50"] == PretrainPlan()  # the shipped generalist's recipe is the default plan
     assert all(p.name == name for name, p in RECIPES.items())
     assert RECIPES["tiny-mt50-cj"].color_jitter == 1.0 and PretrainPlan().color_jitter == 0.0
+    assert RECIPES["tiny-mt50-cj"].steps == 2 * PretrainPlan().steps
 
 
 def test_an_unknown_recipe_lists_the_named_ones(capsys):

@@ -90,14 +90,17 @@ class PretrainPlan:
 
 
 #: The named recipes of `robodual pretrain generalist --recipe NAME`, each into its own directory.
-#: `tiny-mt50` is the shipped one. `tiny-mt50-cj` is the same with colour jitter on the
-#: generalist's images: fine-tuned on new tasks, `tiny-mt50`'s pretrained vision encoder is the
-#: part that does not transfer (docs/experiments.md), and colour jitter is what made the
-#: specialist's encoder hold on scenes it never saw (docs/generalization.md).
+#: `tiny-mt50` is the shipped one. `tiny-mt50-cj` changes two things, each for a measured reason
+#: (docs/experiments.md): colour jitter on the generalist's images, because fine-tuned on new tasks
+#: `tiny-mt50`'s pretrained vision encoder is the part that does not transfer and colour jitter is
+#: what made the specialist's encoder hold on scenes it never saw (docs/generalization.md); and
+#: twice the steps, because `tiny-mt50` ends at a training loss of 0.32, the level at which the
+#: quickstart's generalist trained for half its steps no longer helps the dual policy (0.15 at
+#: the full 3000 steps).
 DEFAULT_RECIPE = "tiny-mt50"
 RECIPES: dict[str, PretrainPlan] = {
     DEFAULT_RECIPE: PretrainPlan(),
-    "tiny-mt50-cj": PretrainPlan(name="tiny-mt50-cj", color_jitter=1.0),
+    "tiny-mt50-cj": PretrainPlan(name="tiny-mt50-cj", color_jitter=1.0, steps=12_000),
 }
 
 

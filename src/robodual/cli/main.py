@@ -297,7 +297,7 @@ def _add_pretrain(sub) -> None:
                                              "ones from several cameras, train the tiny generalist, evaluate it")
     pg.add_argument("--recipe", choices=list(RECIPES), default=DEFAULT_RECIPE,
                     help="the recipe, named after the generalist it ships (robodual.pretrain.RECIPES): tiny-mt50, "
-                         "the shipped one; tiny-mt50-cj, the same with colour jitter on its images")
+                         "the shipped one; tiny-mt50-cj, colour jitter on its images and twice the steps")
     pg.add_argument("--out", default=None, help="the recipe's directory (default: ~/.cache/robodual/pretrain/<name>, "
                                                 "outside the work tree); every stage resumes there")
     pg.add_argument("--threads", type=int, default=None)
