@@ -15,6 +15,10 @@ Without `--cache` the generalist decodes `--frames` frames drawn from the datase
 it on demonstrations collected on seeds that neither training nor evaluation uses, to choose a
 fine-tuning recipe without rollouts. With `--cache` (a generalist cache made for the dataset) it
 reads the chunks the cache holds for every frame and runs no model.
+
+`--shuffle-images` decodes each frame on the images of another drawn frame (a seeded permutation;
+the frame's own task string and targets): how much the generalist reads its images. A generalist
+whose error barely moves under it acts from its instruction alone.
 """
 
 from __future__ import annotations
@@ -40,7 +44,9 @@ def _summary(err: np.ndarray, rows: np.ndarray) -> dict:
 
 
 def fit(dataset_dir: str, generalist_dir: str, cache_dir: str | None = None, frames: int = 128,
-        seed: int = 0, batch_size: int = 32) -> dict:
+        seed: int = 0, batch_size: int = 32, shuffle_images: bool = False) -> dict:
+    if shuffle_images and cache_dir:
+        raise ValueError("generalist_fit: --shuffle-images decodes the frames itself; it cannot read a --cache")
     ds = LeRobotDataset(dataset_dir)
     policy = GeneralistPolicy.from_pretrained(generalist_dir)
     model = policy.generalist.eval()
@@ -56,6 +62,10 @@ def fit(dataset_dir: str, generalist_dir: str, cache_dir: str | None = None, fra
         chunks = GeneralistCache(cache_dir).get_numpy(rows)["actions"]  # (n, k_g, A), slot 0: the task string
     else:
         rows = np.sort(np.random.default_rng(seed).choice(n, min(frames, n), replace=False))
+    # the frame whose images each decoded frame sees: its own, or another drawn frame's (no fixed points)
+    image_rows = rows
+    if shuffle_images and len(rows) > 1:
+        image_rows = rows[(np.arange(len(rows)) + np.random.default_rng(seed + 1).integers(1, len(rows))) % len(rows)]
     target = np.stack([actions[np.minimum(rows + j, n - 1)] for j in range(k)], 1)  # (m, k_g, A)
     real = np.stack([(rows + j < n) & (episodes[np.minimum(rows + j, n - 1)] == episodes[rows])
                      for j in range(k)], 1)
@@ -65,7 +75,7 @@ def fit(dataset_dir: str, generalist_dir: str, cache_dir: str | None = None, fra
         with torch.no_grad():
             for s in range(0, len(rows), batch_size):
                 b = rows[s: s + batch_size]
-                images = {slot: cols[cam][b] for slot, cam in camera_of.items()}
+                images = {slot: cols[cam][image_rows[s: s + batch_size]] for slot, cam in camera_of.items()}
                 texts = tasks[b].tolist()
                 out.append(model.generate(images, texts).actions.numpy())
                 if hasattr(model, "encode_text"):  # the tiny backend's teacher-forced metrics
@@ -79,6 +89,7 @@ def fit(dataset_dir: str, generalist_dir: str, cache_dir: str | None = None, fra
     err[~real] = np.nan
     t = tasks[rows]
     return {"dataset": dataset_dir, "generalist": generalist_dir, "cache": cache_dir, "k_g": k,
+            "images": "another frame's (shuffled)" if shuffle_images else "the frame's own",
             "units": "normalised actions ([-1, 1] per dimension)", "teacher_forced": metrics,
             **_summary(err, np.ones(len(rows), bool)),
             "per_task": {name: _summary(err, t == name) for name in sorted(set(t.tolist()))}}
@@ -92,11 +103,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", type=int, default=128, help="frames to decode without --cache (default 128)")
     ap.add_argument("--seed", type=int, default=0, help="the frame draw's seed")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--shuffle-images", action="store_true",
+                    help="decode each frame on another drawn frame's images (how much the generalist reads them)")
     args = ap.parse_args(argv)
     if args.frames <= 0:
         ap.error(f"--frames must be > 0, got {args.frames}")
+    if args.shuffle_images and args.cache:
+        ap.error("--shuffle-images decodes the frames itself; it cannot be combined with --cache")
     torch.set_num_threads(args.threads)
-    print(json.dumps(fit(args.dataset, args.generalist, args.cache, args.frames, args.seed), indent=2))
+    print(json.dumps(fit(args.dataset, args.generalist, args.cache, args.frames, args.seed,
+                         shuffle_images=args.shuffle_images), indent=2))
 
 
 if __name__ == "__main__":

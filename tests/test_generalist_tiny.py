@@ -443,3 +443,36 @@ def test_generalist_fit_decodes_what_its_cache_holds(dataset, tmp_path):
     assert len(decoded["first_step_abs_error_per_dim"]) == 4 and 0 <= decoded["mean_abs_error"] <= 2
     assert set(decoded["teacher_forced"]) == {"token_accuracy", "first_step_accuracy"} and not cached["teacher_forced"]
     assert sum(t["frames"] for t in decoded["per_task"].values()) == n
+
+
+def test_generalist_fit_shuffle_images_decodes_each_frame_on_another_frames_images(dataset, tmp_path, monkeypatch):
+    """benchmarks/generalist_fit.py --shuffle-images: every decoded frame sees the images of another
+    drawn frame (never its own), with its own task string; it refuses a cache, which holds no
+    images to shuffle."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "generalist_fit", Path(__file__).resolve().parents[1] / "benchmarks" / "generalist_fit.py")
+    gf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gf)
+    tg.train_generalist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
+    gdir = tmp_path / "run" / "checkpoints" / "step-0000002" / "pretrained_model"
+    policy = GeneralistPolicy.from_pretrained(gdir)
+    seen = []
+    real_generate = policy.generalist.generate
+    monkeypatch.setattr(policy.generalist, "generate",
+                        lambda images, texts, **kw: seen.append(np.concatenate(list(images.values()), -1))
+                        or real_generate(images, texts, **kw))
+    monkeypatch.setattr(gf.GeneralistPolicy, "from_pretrained", staticmethod(lambda d: policy))
+    own = gf.fit(str(dataset), str(gdir), frames=10_000, batch_size=7)
+    own_images, seen[:] = np.concatenate(seen), []
+    shuffled = gf.fit(str(dataset), str(gdir), frames=10_000, batch_size=7, shuffle_images=True)
+    shuffled_images = np.concatenate(seen)
+    assert own["images"] == "the frame's own" and shuffled["images"].startswith("another frame's")
+    assert own["frames"] == shuffled["frames"] == len(own_images)
+    # a permutation of the same images, with no frame on its own
+    assert sorted(map(bytes, shuffled_images)) == sorted(map(bytes, own_images))
+    assert not any(np.array_equal(a, b) for a, b in zip(own_images, shuffled_images))
+    with pytest.raises(ValueError, match="--shuffle-images"):
+        gf.fit(str(dataset), str(gdir), cache_dir=str(tmp_path), shuffle_images=True)
