@@ -415,20 +415,26 @@ def test_fine_tuning_maps_another_camera_and_image_size_onto_the_view_slot(datas
                                             init_from=str(pre)), torch.device("cpu"))
 
 
-def test_generalist_fit_decodes_what_its_cache_holds(dataset, tmp_path):
-    """benchmarks/generalist_fit.py: decoding the frames itself gives the errors it reads from a
-    cache of the same generalist (both greedy, on the task string), per step and per dimension,
-    with steps past an episode's end left out."""
+def _generalist_fit_module():
+    """benchmarks/generalist_fit.py, imported from its file (benchmarks/ is not a package)."""
     import importlib.util
     from pathlib import Path
-
-    from robodual.generalist.fingerprint import generalist_fingerprint
-    from robodual.training.cache_generalist import cache_generalist
 
     spec = importlib.util.spec_from_file_location(
         "generalist_fit", Path(__file__).resolve().parents[1] / "benchmarks" / "generalist_fit.py")
     gf = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gf)
+    return gf
+
+
+def test_generalist_fit_decodes_what_its_cache_holds(dataset, tmp_path):
+    """benchmarks/generalist_fit.py: decoding the frames itself gives the errors it reads from a
+    cache of the same generalist (both greedy, on the task string), per step and per dimension,
+    with steps past an episode's end left out."""
+    from robodual.generalist.fingerprint import generalist_fingerprint
+    from robodual.training.cache_generalist import cache_generalist
+
+    gf = _generalist_fit_module()
     tg.train_generalist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
     gdir = tmp_path / "run" / "checkpoints" / "step-0000002" / "pretrained_model"
     cache_generalist(GeneralistPolicy.from_pretrained(gdir).generalist, generalist_fingerprint(gdir), dataset,
@@ -449,13 +455,7 @@ def test_generalist_fit_shuffle_images_decodes_each_frame_on_another_frames_imag
     """benchmarks/generalist_fit.py --shuffle-images: every decoded frame sees the images of another
     drawn frame (never its own), with its own task string; it refuses a cache, which holds no
     images to shuffle."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "generalist_fit", Path(__file__).resolve().parents[1] / "benchmarks" / "generalist_fit.py")
-    gf = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gf)
+    gf = _generalist_fit_module()
     tg.train_generalist(cfg(dataset, tmp_path / "run", steps=2), progress=False)
     gdir = tmp_path / "run" / "checkpoints" / "step-0000002" / "pretrained_model"
     policy = GeneralistPolicy.from_pretrained(gdir)
