@@ -108,11 +108,13 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.frames <= 0:
         ap.error(f"--frames must be > 0, got {args.frames}")
-    if args.shuffle_images and args.cache:
-        ap.error("--shuffle-images decodes the frames itself; it cannot be combined with --cache")
     torch.set_num_threads(args.threads)
-    print(json.dumps(fit(args.dataset, args.generalist, args.cache, args.frames, args.seed,
-                         shuffle_images=args.shuffle_images), indent=2))
+    try:
+        result = fit(args.dataset, args.generalist, args.cache, args.frames, args.seed,
+                     shuffle_images=args.shuffle_images)
+    except ValueError as e:  # fit's own checks of the arguments (one home for each)
+        ap.error(str(e))
+    print(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":
