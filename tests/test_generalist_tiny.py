@@ -476,3 +476,75 @@ def test_generalist_fit_shuffle_images_decodes_each_frame_on_another_frames_imag
     assert not any(np.array_equal(a, b) for a, b in zip(own_images, shuffled_images))
     with pytest.raises(ValueError, match="--shuffle-images"):
         gf.fit(str(dataset), str(gdir), cache_dir=str(tmp_path), shuffle_images=True)
+
+
+# --- the auxiliary state head -----------------------------------------------------------------
+def test_aux_state_head_adds_its_error_to_the_loss_and_reaches_the_vision():
+    """With aux_state_dim > 0 the loss is the token loss plus aux_state_weight times the mean
+    squared error of the BOS state regression, and that error's gradient reaches the ViT (the
+    point of the head: the state is only in the image). The head is never an input at inference."""
+    torch.manual_seed(0)
+    m = TinyGeneralist(tiny_config(aux_state_dim=4, aux_state_weight=2.0)).train()
+    imgs = {CAM: torch.as_tensor(images()[CAM])}
+    texts = ["push the block", "open the drawer"]
+    acts = torch.rand(2, 3, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    state = torch.rand(2, 4, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    batch = {"images": imgs, "instructions": texts, "actions": acts}
+    loss, metrics = m.compute_loss({**batch, "state": state})
+    plain = TinyGeneralist(tiny_config()).train()
+    plain.load_state_dict({k: v for k, v in m.state_dict().items() if not k.startswith("state_head.")})
+    token_loss = plain.compute_loss(batch)[0]
+    assert float(loss.detach()) == pytest.approx(float(token_loss.detach()) + 2.0 * float(metrics["state_aux_loss"]), rel=1e-5)
+    m.zero_grad()
+    metrics_only = m.compute_loss({**batch, "state": state})[1]["state_aux_loss"]
+    assert not metrics_only.requires_grad
+    prefix_grad = torch.autograd.grad(
+        torch.nn.functional.mse_loss(m.state_head(m.trunk(*m.embed_prompt(imgs, *m.encode_text(texts)))[0][:, -1]),
+                                     state), m.vision[0].patch.weight)[0]
+    assert prefix_grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="aux_state_dim.*needs `state`"):
+        m.compute_loss(batch)
+    with pytest.raises(ValueError, match="no auxiliary state head"):
+        plain.compute_loss({**batch, "state": state})
+    with pytest.raises(ValueError, match=r"state has shape \(2, 3\), expected \(2, 4\)"):
+        m.compute_loss({**batch, "state": state[:, :3]})
+    out = m.eval().generate(images(1), ["push the block"])  # inference does not use it
+    assert out.actions.shape == (1, 3, 4)
+
+
+@pytest.mark.parametrize("kw,match", [({"aux_state_dim": -1}, "aux_state_dim must be an integer >= 0"),
+                                      ({"aux_state_dim": 1.5}, "aux_state_dim"),
+                                      ({"aux_state_weight": -1.0}, "aux_state_weight must be a finite number >= 0"),
+                                      ({"aux_state_weight": float("inf")}, "aux_state_weight")])
+def test_aux_state_config_is_validated(kw, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_config(**kw)
+
+
+def test_training_with_the_aux_state_head_and_fine_tuning_from_it(dataset, tmp_path):
+    """A run with the head trains it on the dataset's normalised state and saves it; a fine-tune
+    on data of the same state size keeps it; one whose state differs drops it (and says so),
+    and a config whose head does not fit its own dataset is refused before training."""
+    ds = LeRobotDataset(dataset)
+    dim = int(ds.features["observation.state"]["shape"][0])
+    tc = cfg(dataset, tmp_path / "pre", steps=4)
+    tc.overrides.update(aux_state_dim=dim)
+    pre = tg.train_generalist(tc, progress=False)
+    summary = json.loads((tmp_path / "pre" / "train_summary.json").read_text())
+    assert "aux_state_head" in summary["params"]
+    assert any(k.startswith("state_head.") for k in weights(tmp_path / "pre"))
+    batch = tg.build_task(GeneralistTrainConfig(dataset=str(dataset), out=str(tmp_path / "ft"), steps=2, batch_size=4,
+                                                logger="none", init_from=str(pre)), torch.device("cpu"))
+    b = batch.make_batch(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    assert b["state"].shape == (4, dim) and float(b["state"].abs().max()) <= 1.0 + 1e-6
+    other = write_synthetic_dataset(tmp_path / "other", episodes=2, seed=5, state_dim=dim + 1)
+    task = tg.build_task(GeneralistTrainConfig(dataset=str(other), out=str(tmp_path / "ft2"), steps=2, batch_size=4,
+                                               logger="none", init_from=str(pre)), torch.device("cpu"))
+    assert task.model.state_head is None and task.policy.config.aux_state_dim == 0
+    assert "dropped" in task.policy.extra["aux_state_head"]
+    assert "state" not in task.make_batch(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    bad = cfg(other, tmp_path / "bad", steps=2)
+    bad.overrides.update(aux_state_dim=dim)
+    with pytest.raises(ValueError, match=f"aux_state_dim is {dim}.*has {dim + 1} dimensions"):
+        tg.train_generalist(bad, progress=False)
+    assert not (tmp_path / "bad" / "checkpoints").exists()

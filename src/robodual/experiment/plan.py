@@ -43,6 +43,12 @@ HOW_TO_RUN = frozenset({"dataset", "out", "policy", "generalist", "cache", "init
 #: computed before they existed: left out of a hash at that value, so that adding one stales no
 #: stored result; set to anything else, they count. (A field whose default changes is never here.)
 NEUTRAL_ADDITIONS = {"first_step_weight": 1.0, "init_reset": None}
+#: The same for model-config fields (the tiny generalist's auxiliary state head, off at 0).
+NEUTRAL_MODEL_ADDITIONS = {"aux_state_dim": 0, "aux_state_weight": 1.0}
+
+
+def _without_neutral(values: dict, neutral: dict) -> dict:
+    return {k: v for k, v in values.items() if not (k in neutral and v == neutral[k])}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"
@@ -99,15 +105,15 @@ def resolved_training(train, cameras: list[str], image_size: int, pretrained: bo
     a fine-tuned generalist keeps its pretrained config, which the pretraining step's hash covers)."""
     from ..training.config import GeneralistTrainConfig
 
-    values = {k: v for k, v in asdict(train).items() if not (k in NEUTRAL_ADDITIONS and v == NEUTRAL_ADDITIONS[k])}
-    out = {"train": _what(values)}
+    out = {"train": _what(_without_neutral(asdict(train), NEUTRAL_ADDITIONS))}
     if pretrained:
         return out
     keys = [f"observation.images.{c}" for c in (train.cameras or cameras)]  # the run's own, else the data's
     if isinstance(train, GeneralistTrainConfig):
         from ..training.train_generalist import generalist_config
 
-        model = generalist_config(train, keys, action_dim=1, data_size=image_size).to_dict()
+        model = _without_neutral(generalist_config(train, keys, action_dim=1, data_size=image_size).to_dict(),
+                                 NEUTRAL_MODEL_ADDITIONS)
     else:
         from ..training.train_specialist import specialist_config
 

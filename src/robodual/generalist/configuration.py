@@ -109,6 +109,15 @@ class TinyGeneralistConfig(GeneralistConfig):
         text_max_tokens: instruction tokens kept (padded / truncated).
         text_dim: hidden size of that encoder (all-MiniLM-L6-v2: 384).
         lr: AdamW learning rate for training from scratch.
+        aux_state_dim: dimensions of the robot's own state (proprio) that an auxiliary head
+            regresses, in training only, from the prompt's last (BOS) hidden state; 0: no head.
+            Not in the paper, whose generalist starts from a vision encoder pretrained on web
+            images. Ours starts from random weights, and on many tasks it learns to act from the
+            instruction alone and never reads its images (docs/experiments.md, "Does the
+            generalist read its images?"). The state is not among its inputs: only the image
+            shows where the arm is, so the head makes the decoder take it from there.
+        aux_state_weight: weight of that head's mean squared error (on the state normalised to
+            [-1, 1]) beside the token loss.
     """
 
     backend: ClassVar[str] = "tiny"
@@ -122,11 +131,19 @@ class TinyGeneralistConfig(GeneralistConfig):
     text_max_tokens: int = 16
     text_dim: int = 384
     lr: float = 1e-3
+    aux_state_dim: int = 0
+    aux_state_weight: float = 1.0
 
     def validate(self) -> None:
         super().validate()
         _positive(self, "width", "layers", "heads", "patch_size", "vision_layers", "mlp_ratio", "text_max_tokens",
                   "text_dim")
+        if isinstance(self.aux_state_dim, bool) or not isinstance(self.aux_state_dim, int) or self.aux_state_dim < 0:
+            raise ValueError(f"generalist config: aux_state_dim must be an integer >= 0 (0: no auxiliary state head), "
+                             f"got {self.aux_state_dim!r}")
+        w = self.aux_state_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < math.inf:
+            raise ValueError(f"generalist config: aux_state_weight must be a finite number >= 0, got {w!r}")
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"generalist config: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"

@@ -12,6 +12,8 @@
 
 Training is next-token cross-entropy on the decoded part only (action tokens and separators);
 tokens of padded steps (past an episode's end) are masked, and so is the separator announcing one.
+With `aux_state_dim > 0` a linear head on the BOS position's last hidden state also regresses the
+robot's own (normalised) state, which is not an input: only the images show it (training only).
 `generate` decodes greedily with a key/value cache, constrained to action ids at action positions
 and to SEP at separator positions.
 """
@@ -97,6 +99,8 @@ class TinyGeneralist(Generalist):
         self.blocks = nn.ModuleList(Block(W, config.heads, config.mlp_ratio) for _ in range(config.layers))
         self.norm = nn.LayerNorm(W)
         self.head = nn.Linear(W, self.vocab_size)
+        # training only: the robot's state regressed from what the prompt has read (config docs)
+        self.state_head = nn.Linear(W, config.aux_state_dim) if config.aux_state_dim else None
         self._text = None
         self._init_weights()
 
@@ -157,6 +161,8 @@ class TinyGeneralist(Generalist):
             "decoder": n([self.blocks, self.norm]),
             "head": n([self.head]),
         }
+        if self.state_head is not None:
+            out["aux_state_head"] = n([self.state_head])
         out["total"] = sum(p.numel() for p in self.parameters())
         out["trainable"] = sum(p.numel() for p in self.parameters() if p.requires_grad)
         return out
@@ -207,6 +213,14 @@ class TinyGeneralist(Generalist):
         """x: (B, L, W) new embeddings (positions added); key_valid: (B, L_past + L).
 
         Returns (logits (B, L, V), hidden states at latent_layer (B, L, W), the new cache)."""
+        h, latent, cache = self.trunk(x, key_valid, past)
+        return self.head(h), latent, cache
+
+    def trunk(
+        self, x: torch.Tensor, key_valid: torch.Tensor, past: list[KV] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, list[KV]]:
+        """`run` without the vocabulary head: (last hidden states, normed (B, L, W), hidden states
+        at latent_layer, the new cache)."""
         B, L, _ = x.shape
         Lk = key_valid.shape[1]
         causal = torch.ones(L, Lk, dtype=torch.bool, device=x.device).tril(Lk - L)
@@ -222,7 +236,7 @@ class TinyGeneralist(Generalist):
         x = self.norm(x)
         if latent is None:
             latent = x
-        return self.head(x), latent, cache
+        return x, latent, cache
 
     def target_tokens(self, actions: torch.Tensor, action_mask: torch.Tensor | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -241,6 +255,7 @@ class TinyGeneralist(Generalist):
     def forward(
         self, images: dict, text_states: torch.Tensor, text_mask: torch.Tensor, actions: torch.Tensor,
         action_mask: torch.Tensor | None = None, return_accuracy: bool = False, first_step_weight: float = 1.0,
+        state: torch.Tensor | None = None,
     ):
         """Teacher-forced loss (the module call, so that DDP sees it). With `return_accuracy`, also
         {"token_accuracy": greedy argmax over the action ids on the real action tokens,
@@ -249,20 +264,35 @@ class TinyGeneralist(Generalist):
         that copies the previous step scores a high token accuracy while decoding its own chunks
         badly; the first step has nothing to copy, and says how well the image and instruction
         are read. `first_step_weight` weighs the first step's tokens in the loss (the mean is over
-        the weights)."""
+        the weights). `state` (B, aux_state_dim), normalised: the auxiliary head's target (its
+        mean squared error, times `aux_state_weight`, is added to the loss; "state_aux_loss" in
+        the metrics); needed when the model has the head, refused when it has none."""
+        if (state is None) != (self.state_head is None):
+            raise ValueError("generalist forward: " + (
+                f"the model regresses a {self.config.aux_state_dim}-d state (aux_state_dim) and needs `state`"
+                if state is None else "`state` given, but the model has no auxiliary state head (aux_state_dim = 0)"))
         prefix, valid = self.embed_prompt(images, text_states, text_mask)
         ids, lm = self.target_tokens(actions, action_mask)
         P, D = prefix.shape[1], ids.shape[1]
         tok = self.embed(ids[:, :-1]) + self.pos[:, P: P + D - 1]
         x = torch.cat([prefix, tok], 1)
         kv = torch.cat([valid, torch.ones_like(ids[:, :-1], dtype=torch.bool)], 1)
-        logits = self.run(x, kv)[0][:, P - 1:]  # position P-1 (BOS) predicts the first decoded token
+        hidden = self.trunk(x, kv)[0]
+        logits = self.head(hidden[:, P - 1:])  # position P-1 (BOS) predicts the first decoded token
         ce = F.cross_entropy(logits.float().reshape(-1, self.vocab_size), ids.reshape(-1), reduction="none")
         w = lm.float()
         if first_step_weight != 1:
             w[:, : self.config.action_dim] *= first_step_weight
         w = w.reshape(-1)
         loss = (ce * w).sum() / w.sum().clamp_min(1.0)
+        aux = {}
+        if state is not None:
+            want = (prefix.shape[0], self.config.aux_state_dim)
+            if tuple(state.shape) != want:
+                raise ValueError(f"generalist forward: state has shape {tuple(state.shape)}, expected {want}")
+            se = F.mse_loss(self.state_head(hidden[:, P - 1]).float(), state.to(hidden.device).float())
+            loss = loss + self.config.aux_state_weight * se
+            aux["state_aux_loss"] = se.detach()
         if not return_accuracy:
             return loss
         with torch.no_grad():
@@ -272,14 +302,14 @@ class TinyGeneralist(Generalist):
             acc = hit.sum().float() / act.sum().clamp_min(1)
             A = self.config.action_dim
             first = hit[:, :A].sum().float() / act[:, :A].sum().clamp_min(1)
-        return loss, {"token_accuracy": acc, "first_step_accuracy": first}
+        return loss, {"token_accuracy": acc, "first_step_accuracy": first, **aux}
 
     def compute_loss(self, batch: dict, model: nn.Module | None = None) -> tuple[torch.Tensor, dict]:
         """See `Generalist.compute_loss`; the instruction goes through the frozen text encoder."""
         states, mask = self.encode_text(batch["instructions"])
         return (model or self)(batch["images"], states, mask, batch["actions"].to(self.device),
                                batch.get("action_mask"), return_accuracy=True,
-                               first_step_weight=batch.get("first_step_weight", 1.0))
+                               first_step_weight=batch.get("first_step_weight", 1.0), state=batch.get("state"))
 
     # --- inference ----------------------------------------------------------------------------
     @torch.no_grad()

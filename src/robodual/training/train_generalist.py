@@ -97,6 +97,14 @@ def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.devi
                          " (the dataset's images are resized to it; leave image_size unset)")
     base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from),
                       augmentation=tc.augmentation)
+    aux = getattr(gcfg, "aux_state_dim", 0)
+    state_dim = int(ds.features[STATE_KEY]["shape"][0]) if STATE_KEY in ds.features else 0
+    if aux and aux != state_dim:  # the head is training-only; another robot's state cannot feed it
+        print(f"init_from: the auxiliary state head is dropped: it regresses a {aux}-d state, the dataset's "
+              f"{STATE_KEY!r} has {state_dim or 'no'} dimensions", flush=True)
+        gcfg.aux_state_dim = 0
+        base.generalist.state_head = None
+        base.extra["aux_state_head"] = f"dropped ({aux}-d, the dataset's state is {state_dim}-d)"
     if tc.init_reset:  # those parts start from a fresh model's weights (seeded: the same every run)
         base.generalist.reinitialize(tc.init_reset, seed=tc.seed)
         base.extra["init_reset"] = list(tc.init_reset)
@@ -118,6 +126,13 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
         model = build_generalist(gcfg).to(device)
         policy = GeneralistPolicy(model, stats, ACTION_KEY, extra)
 
+    aux_dim = getattr(gcfg, "aux_state_dim", 0)
+    if aux_dim:  # the auxiliary head's target: the state at the chunk's first frame, in [-1, 1]
+        have = int(ds.features[STATE_KEY]["shape"][0]) if STATE_KEY in ds.features else 0
+        if have != aux_dim:
+            raise ValueError(f"generalist config: aux_state_dim is {aux_dim}, but the dataset's {STATE_KEY!r} has "
+                             f"{have or 'no'} dimensions; set aux_state_dim to {have} or 0")
+        state_stats = dataset_stats(ds, (STATE_KEY,))[STATE_KEY]
     image_keys = gcfg.image_keys
     # camera_pool: every camera of the run is read, and each sample's view slot takes one of them
     read_keys = dataset_image_keys(ds, tc.cameras) if tc.camera_pool else list(image_keys)
@@ -154,6 +169,7 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
             "instructions": instructions,
             "actions": policy.action_stats.normalize(torch.as_tensor(b["actions"], device=device)),
             "action_mask": torch.as_tensor(b["action_mask"], device=device),
+            **({"state": state_stats.normalize(torch.as_tensor(b["state"], device=device))} if aux_dim else {}),
             **({"first_step_weight": float(tc.first_step_weight)} if tc.first_step_weight != 1 else {}),
         }
 
