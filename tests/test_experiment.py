@@ -156,6 +156,13 @@ def test_a_trainer_field_added_at_its_neutral_value_keeps_every_hash():
     changed = {k for k, h in hashes(raw).items() if before.get(k) != h}
     assert {k[0] for k in changed} >= {"train_generalist"}
     assert not any(k[0] in ("collect", "subset") for k in changed)
+    # a model-config field added later (the auxiliary state head): the same, off at 0
+    gen["train"]["first_step_weight"] = 1.0
+    own = dict(gen["train"].get("overrides", {}))
+    gen["train"]["overrides"] = {**own, "aux_state_dim": 0, "aux_state_weight": 1.0}
+    assert hashes(raw) == before
+    gen["train"]["overrides"] = {**own, "aux_state_dim": 4}
+    assert {k[0] for k, h in hashes(raw).items() if before.get(k) != h} >= {"train_generalist"}
 
 
 def test_an_eval_default_changes_the_eval_hashes_only(monkeypatch):

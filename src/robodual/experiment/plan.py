@@ -105,7 +105,10 @@ def resolved_training(train, cameras: list[str], image_size: int, pretrained: bo
     a fine-tuned generalist keeps its pretrained config, which the pretraining step's hash covers)."""
     from ..training.config import GeneralistTrainConfig
 
-    out = {"train": _what(_without_neutral(asdict(train), NEUTRAL_ADDITIONS))}
+    values = _without_neutral(asdict(train), NEUTRAL_ADDITIONS)
+    if values.get("overrides"):  # model fields stated at their neutral value count as unset
+        values["overrides"] = _without_neutral(values["overrides"], NEUTRAL_MODEL_ADDITIONS)
+    out = {"train": _what(values)}
     if pretrained:
         return out
     keys = [f"observation.images.{c}" for c in (train.cameras or cameras)]  # the run's own, else the data's
