@@ -45,7 +45,9 @@ def test_an_unknown_recipe_lists_the_named_ones(capsys):
 @pytest.mark.slow
 def test_the_recipe_ships_a_generalist_with_its_card_and_a_new_machine_resumes_it(tmp_path, monkeypatch):
     out, store = tmp_path / "pre", tmp_path / "store"
-    summary = run_pretrain(out, plan(), threads=1, ship_root=store)
+    # the auxiliary state head and the training cameras reach the training run and the card
+    summary = run_pretrain(out, plan(train_cameras=["topview", "corner2"], overrides={**TINY, "aux_state_dim": 4}),
+                           threads=1, ship_root=store)
     assert summary["tasks"] == ["reach"] and summary["left_out"] == {"drawer-open": "held out (a target task)"}
     assert list(summary["eval"]["per_task_successes"]) == ["reach"]  # held-out tasks are not its card's
     monkeypatch.setattr(shipped, "SHIPPED_DIR", store)
@@ -56,20 +58,30 @@ def test_the_recipe_ships_a_generalist_with_its_card_and_a_new_machine_resumes_i
     assert card["data"]["held_out_tasks"] == ["drawer-open"] and card["data"]["cameras"] == ["topview", "corner2"]
     assert card["training"]["steps"] == 2 and card["machine"]["cpu"]
     assert card["training"]["color_jitter"] == 0.5  # the plan's augmentation reaches the training run
+    assert "aux_state_head" in card["training"]["model"] and card["data"]["train_cameras"] == ["topview", "corner2"]
     assert json.loads((out / "generalist" / "train_config.json").read_text())["color_jitter"] == 0.5
     text = (store / "tiny-test" / "README.md").read_text()
     assert "Held out" in text and "| reach | " in text and "robodual pretrain generalist --threads 1 --recipe tiny-test" in text
     assert "colour jitter 0.5" in text
     # running the recipe again changes nothing of the finished training
     before = (out / "generalist" / "train_summary.json").read_text()
-    run_pretrain(out, plan(), threads=1, stages=("survey", "collect", "train"))
+    run_pretrain(out, plan(train_cameras=["topview", "corner2"], overrides={**TINY, "aux_state_dim": 4}), threads=1,
+                 stages=("survey", "collect", "train"))
     assert (out / "generalist" / "train_summary.json").read_text() == before
     # a session about to end exports the resume state; a new machine continues from it
     state = export_resume_state(out, tmp_path / "resume")
     assert sorted(p.name for p in state.iterdir()) == ["expert_survey.json", "pretrain.json", "step-0000002",
                                                        "train_config.json"]
     fresh = tmp_path / "fresh"
-    again = run_pretrain(fresh, plan(steps=3), threads=1, stages=("survey", "collect", "train"),
+    again = run_pretrain(fresh, plan(steps=3, train_cameras=["topview", "corner2"],
+                                     overrides={**TINY, "aux_state_dim": 4}), threads=1, stages=("survey", "collect", "train"),
                          resume_from=state)
     run = json.loads((fresh / "generalist" / "train_summary.json").read_text())
     assert run["resumed_from"] == 2 and run["steps"] == 3 and again["policy"]
+
+
+def test_train_cameras_must_be_recorded():
+    assert PretrainPlan(train_cameras=["topview", "corner2"]).train_cameras == ["topview", "corner2"]
+    for bad in (["gripperPOV"], []):
+        with pytest.raises(ValueError, match="train_cameras .* subset of the recorded cameras"):
+            PretrainPlan(train_cameras=bad)

@@ -51,6 +51,7 @@ class PretrainPlan:
         survey_start: the first survey seed.
         min_expert_success: a task whose expert succeeds on fewer of the survey seeds is left out.
         cameras: Meta-World cameras recorded; each sample's view is drawn from them.
+        train_cameras: the recorded cameras training draws the view from (None: all of `cameras`).
         image_size: rendered image side in pixels (the generalist's input).
         episodes: successful demonstrations per pretraining task.
         seed_start: first collection seed (apart from the target tasks' 0... and evaluation's 100000...).
@@ -71,6 +72,7 @@ class PretrainPlan:
     survey_start: int = 900_000
     min_expert_success: float = 0.8
     cameras: list[str] = field(default_factory=lambda: ["topview", "corner2", "corner"])
+    train_cameras: list[str] | None = None
     image_size: int = 64
     episodes: int = 10
     seed_start: int = 50_000
@@ -87,6 +89,11 @@ class PretrainPlan:
     eval_seed_start: int = 100_000
     eval_max_steps: int = 300
     eval_num_envs: int = 4  # how the evaluation runs (the same episodes at any number)
+
+    def __post_init__(self) -> None:
+        if self.train_cameras is not None and (not self.train_cameras or set(self.train_cameras) - set(self.cameras)):
+            raise ValueError(f"pretrain plan: train_cameras {self.train_cameras} must be a non-empty subset of the "
+                             f"recorded cameras {self.cameras}")
 
 
 #: The named recipes of `robodual pretrain generalist --recipe NAME`, each into its own directory.
@@ -254,7 +261,7 @@ def run_pretrain(out: str | Path, plan: PretrainPlan | None = None, threads: int
     tc = GeneralistTrainConfig(dataset=str(data), out=str(run), backend="tiny", steps=plan.steps,
                                batch_size=plan.batch_size, lr=plan.lr, save_every=plan.save_every,
                                keep_checkpoints=1, camera_pool=True, threads=threads, color_jitter=plan.color_jitter,
-                               overrides=dict(plan.overrides))
+                               overrides=dict(plan.overrides), cameras=plan.train_cameras)
     final = run / "checkpoints" / f"step-{plan.steps:07d}" / "pretrained_model"
     finished = run / "train_summary.json"
     if final.is_dir() and finished.is_file() and json.loads(finished.read_text()).get("steps") == plan.steps:
@@ -314,7 +321,8 @@ def model_card(plan: PretrainPlan, summary: dict, out: Path) -> dict:
             "episodes": sum(len(e["seeds"]) for e in per_task.values()),
             "frames": sum(sum(e["lengths"]) for e in per_task.values()),
             "seeds": f"from {plan.seed_start} per task (failed attempts skipped)",
-            "cameras": plan.cameras, "image_size": plan.image_size,
+            "cameras": plan.cameras, "train_cameras": plan.train_cameras or plan.cameras,
+            "image_size": plan.image_size,
             "expert_survey": f"{plan.survey_seeds} seeds per task from {plan.survey_start}; a task is kept at "
                              f">= {plan.min_expert_success:.0%} expert success",
         },
@@ -355,8 +363,8 @@ view slot and resizes your images to its {d['image_size']} px input.
 
 ## Data
 - {d['episodes']} scripted-expert demonstrations ({d['frames']} frames), {d['episodes_per_task']} per task, {d['seeds']}.
-- Cameras: {', '.join(d['cameras'])} at {d['image_size']} px; each training sample's view slot shows one of them,
-  drawn uniformly (so no one camera is the only one it knows).
+- Cameras: {', '.join(d['cameras'])} recorded at {d['image_size']} px; each training sample's view slot shows one of
+  {', '.join(d.get('train_cameras') or d['cameras'])}, drawn uniformly (so no one camera is the only one it knows).
 - Tasks ({len(d['tasks'])}): {', '.join(d['tasks'])}.
 - Expert survey: {d['expert_survey']}.
 - Held out (never collected, the targets of robodual's claims experiments and quickstart, as
