@@ -502,8 +502,8 @@ def test_aux_state_head_adds_its_error_to_the_loss_and_reaches_the_vision():
         torch.nn.functional.mse_loss(m.state_head(m.trunk(*m.embed_prompt(imgs, *m.encode_text(texts)))[0][:, -1]),
                                      state), m.vision[0].patch.weight)[0]
     assert prefix_grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="aux_state_dim.*needs `state`"):
-        m.compute_loss(batch)
+    # without a state (a benchmark's teacher-forced loss) the loss is the token loss alone
+    assert float(m.compute_loss(batch)[0].detach()) == pytest.approx(float(token_loss.detach()), rel=1e-5)
     with pytest.raises(ValueError, match="no auxiliary state head"):
         plain.compute_loss({**batch, "state": state})
     with pytest.raises(ValueError, match=r"state has shape \(2, 3\), expected \(2, 4\)"):

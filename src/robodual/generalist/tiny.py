@@ -266,11 +266,11 @@ class TinyGeneralist(Generalist):
         are read. `first_step_weight` weighs the first step's tokens in the loss (the mean is over
         the weights). `state` (B, aux_state_dim), normalised: the auxiliary head's target (its
         mean squared error, times `aux_state_weight`, is added to the loss; "state_aux_loss" in
-        the metrics); needed when the model has the head, refused when it has none."""
-        if (state is None) != (self.state_head is None):
-            raise ValueError("generalist forward: " + (
-                f"the model regresses a {self.config.aux_state_dim}-d state (aux_state_dim) and needs `state`"
-                if state is None else "`state` given, but the model has no auxiliary state head (aux_state_dim = 0)"))
+        the metrics); without it the loss is the token loss alone (as a benchmark measures it).
+        Refused when the model has no head: training would silently not do what it was asked."""
+        if state is not None and self.state_head is None:
+            raise ValueError("generalist forward: `state` given, but the model has no auxiliary state head "
+                             "(aux_state_dim = 0)")
         prefix, valid = self.embed_prompt(images, text_states, text_mask)
         ids, lm = self.target_tokens(actions, action_mask)
         P, D = prefix.shape[1], ids.shape[1]
