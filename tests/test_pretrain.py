@@ -30,8 +30,9 @@ def test_held_out_and_failing_tasks_are_left_out_with_their_reason():
 def test_each_named_recipe_ships_under_its_own_name():
     assert RECIPES["tiny-mt50"] == PretrainPlan()  # the shipped generalist's recipe is the default plan
     assert all(p.name == name for name, p in RECIPES.items())
-    assert RECIPES["tiny-mt50-cj"].color_jitter == 1.0 and PretrainPlan().color_jitter == 0.0
-    assert RECIPES["tiny-mt50-cj"].steps == 2 * PretrainPlan().steps
+    aux = RECIPES["tiny-mt50-aux"]  # the default plan with the auxiliary state head, on two of its cameras
+    assert aux.overrides == {"aux_state_dim": 4} and PretrainPlan().overrides == {}
+    assert aux.train_cameras == ["topview", "corner2"] and aux.cameras == PretrainPlan().cameras
 
 
 def test_an_unknown_recipe_lists_the_named_ones(capsys):
@@ -39,7 +40,7 @@ def test_an_unknown_recipe_lists_the_named_ones(capsys):
 
     with pytest.raises(SystemExit) as e:
         main(["pretrain", "generalist", "--recipe", "nope"])
-    assert e.value.code == 2 and "'tiny-mt50', 'tiny-mt50-cj'" in capsys.readouterr().err
+    assert e.value.code == 2 and "'tiny-mt50', 'tiny-mt50-aux'" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -97,17 +97,19 @@ class PretrainPlan:
 
 
 #: The named recipes of `robodual pretrain generalist --recipe NAME`, each into its own directory.
-#: `tiny-mt50` is the shipped one. `tiny-mt50-cj` changes two things, each for a measured reason
-#: (docs/experiments.md): colour jitter on the generalist's images, because fine-tuned on new tasks
-#: `tiny-mt50`'s pretrained vision encoder is the part that does not transfer and colour jitter is
-#: what made the specialist's encoder hold on scenes it never saw (docs/generalization.md); and
-#: twice the steps, because `tiny-mt50` ends at a training loss of 0.32, the level at which the
-#: quickstart's generalist trained for half its steps no longer helps the dual policy (0.15 at
-#: the full 3000 steps).
+#: `tiny-mt50` was the first; it never reads its images: on its own pretraining frames it decodes
+#: the same chunks from another frame's images as from its own (docs/experiments.md, "Does the
+#: generalist read its images?"), and so did every variant tried without the auxiliary head
+#: (a pool of topview and corner2 at 1000 steps; colour jitter with twice the steps at 2000).
+#: `tiny-mt50-aux` regresses the arm's state from the prompt in training (`aux_state_dim`), which
+#: only the image shows, and reads its images from its first checkpoint on. It draws its view from
+#: topview and corner2 only (the blind pool it was measured against; `corner`, recorded too, was not
+#: tried) and trains half of `tiny-mt50`'s steps, what one session's CPU held.
 DEFAULT_RECIPE = "tiny-mt50"
 RECIPES: dict[str, PretrainPlan] = {
     DEFAULT_RECIPE: PretrainPlan(),
-    "tiny-mt50-cj": PretrainPlan(name="tiny-mt50-cj", color_jitter=1.0, steps=12_000),
+    "tiny-mt50-aux": PretrainPlan(name="tiny-mt50-aux", train_cameras=["topview", "corner2"], steps=3000,
+                                  overrides={"aux_state_dim": 4}),
 }
 
 

@@ -291,13 +291,13 @@ def _add_pretrain(sub) -> None:
     """`robodual pretrain`."""
     from ..pretrain import DEFAULT_RECIPE, RECIPES
 
-    pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipe of tiny-mt50)")
+    pr = sub.add_parser("pretrain", help="pretrain a generalist to ship (the recipes of tiny-mt50 and tiny-mt50-aux)")
     prsub = pr.add_subparsers(dest="what", required=True, parser_class=_Parser)
     pg = prsub.add_parser("generalist", help="survey the Meta-World experts, collect every task but the held-out "
                                              "ones from several cameras, train the tiny generalist, evaluate it")
     pg.add_argument("--recipe", choices=list(RECIPES), default=DEFAULT_RECIPE,
                     help="the recipe, named after the generalist it ships (robodual.pretrain.RECIPES): tiny-mt50, "
-                         "the shipped one; tiny-mt50-cj, colour jitter on its images and twice the steps")
+                         "the first; tiny-mt50-aux, with an auxiliary head that regresses the arm's state, so that it reads its images")
     pg.add_argument("--out", default=None, help="the recipe's directory (default: ~/.cache/robodual/pretrain/<name>, "
                                                 "outside the work tree); every stage resumes there")
     pg.add_argument("--threads", type=int, default=None)
