@@ -354,6 +354,9 @@ def card_markdown(card: dict) -> str:
     left = "\n".join(f"- `{task}`: {why}" for task, why in d["left_out"].items())
     wall = f"{t['wall_s'] / 3600:.1f} h" if t.get("wall_s") else "not recorded"
     jitter = f", colour jitter {t['color_jitter']:g} on its images" if t.get("color_jitter") else ""
+    if (t.get("model") or {}).get("aux_state_head"):
+        jitter += (", plus the squared error of an auxiliary head that regresses the arm's state from the prompt "
+                   "(`aux_state_dim`; training only: the state is not an input, so only the images show it)")
     return f"""# {card['name']}: a tiny VLA generalist pretrained on {len(d['tasks'])} Meta-World tasks
 
 A `tiny`-backend generalist (a small ViT per view slot, a frozen all-MiniLM-L6-v2 instruction
