@@ -773,3 +773,37 @@ def test_a_rows_own_cameras_are_the_sensors_its_hash_resolves():
 
     assert sensors(["topview"]) == ["observation.images.topview"]
     assert sensors(None) == ["observation.images.topview", "observation.images.gripperPOV"]
+
+
+def test_a_killed_runner_cancels_its_running_step(tmp_path):
+    """SIGTERM (`kill` of the runner) stops the run as Ctrl-C does: the running step's job is
+    cancelled, not left training on in its own process, and the handler is put back."""
+    import os
+    import signal
+
+    from robodual.experiment.runner import run_plan
+
+    cancelled = []
+
+    class Job:
+        def done(self):
+            os.kill(os.getpid(), signal.SIGTERM)  # the runner is killed while the step runs
+            return False
+
+        def result(self):
+            raise AssertionError("never finishes")
+
+        def cancel(self):
+            cancelled.append(True)
+
+    class Executor:
+        max_parallel = 1
+
+        def submit(self, step_dir, device, threads, *, num_envs=1):
+            return Job()
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        run_plan(Plan(parse_config(_raw())), tmp_path / "exp", Executor(), progress=False)
+    assert cancelled == [True]
+    assert signal.getsignal(signal.SIGTERM) == before

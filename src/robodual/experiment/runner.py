@@ -9,7 +9,9 @@ seconds) at the rate measured on finished steps of the same kind in this experim
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -64,6 +66,20 @@ class Rates:
         return secs / max(units, 1e-9) * step.units
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _sigterm_as_interrupt():
+    """Make SIGTERM interrupt the run as Ctrl-C does, so that a killed runner cancels its steps'
+    processes instead of leaving them training on (a step process is not in the runner's signal's
+    way: `kill PID` reaches the runner only). Returns the previous handler (None off the main
+    thread, where signals cannot be handled)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _interrupt)
+
+
 def plan_table(plan: Plan, root: Path, rates: Rates) -> str:
     """The plan as a text table: one row per step."""
     rows = [("#", "step", "status", "budget", "estimate", "directory")]
@@ -109,6 +125,7 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
     bar = tqdm(total=len(plan.steps), initial=len(skipped), desc="steps", unit="step", file=out,
                disable=not progress, dynamic_ncols=True)
     failure: str | None = None
+    previous = _sigterm_as_interrupt()
     try:
         while pending or running:
             if failure is None:
@@ -150,12 +167,14 @@ def run_plan(plan: Plan, root: Path, executor: Executor | None = None, *, device
                     parts.append(f"{s.title}: {_fmt_s(now - t0)} elapsed, ETA {_fmt_s(None if est is None else est - (now - t0))}")
                 bar.set_postfix_str("; ".join(parts), refresh=True)
                 time.sleep(poll_s)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (`kill`): the running steps' processes stop too
         for _, job, _ in running.values():
             job.cancel()
         raise
     finally:
         bar.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if failure:
         raise StepFailed(failure)
     return {"ran": ran, "skipped": skipped, "restored": restored}
