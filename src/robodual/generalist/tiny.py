@@ -219,8 +219,8 @@ class TinyGeneralist(Generalist):
     def trunk(
         self, x: torch.Tensor, key_valid: torch.Tensor, past: list[KV] | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, list[KV]]:
-        """`run` without the vocabulary head: (last hidden states, normed (B, L, W), hidden states
-        at latent_layer, the new cache)."""
+        """`run` without the vocabulary head: (the last layer's normed hidden states (B, L, W),
+        the hidden states at latent_layer, the new cache)."""
         B, L, _ = x.shape
         Lk = key_valid.shape[1]
         causal = torch.ones(L, Lk, dtype=torch.bool, device=x.device).tril(Lk - L)
