@@ -45,10 +45,6 @@ HOW_TO_RUN = frozenset({"dataset", "out", "policy", "generalist", "cache", "init
 NEUTRAL_ADDITIONS = {"first_step_weight": 1.0, "init_reset": None}
 #: The same for model-config fields (the tiny generalist's auxiliary state head, off at 0).
 NEUTRAL_MODEL_ADDITIONS = {"aux_state_dim": 0, "aux_state_weight": 1.0}
-
-
-def _without_neutral(values: dict, neutral: dict) -> dict:
-    return {k: v for k, v in values.items() if not (k in neutral and v == neutral[k])}
 #: Steps that use the whole machine; the local executor runs one at a time.
 HEAVY = {"collect", "train_generalist", "cache", "train_specialist", "eval", "bench"}
 DONE_MARKER = "done.json"
@@ -97,6 +93,11 @@ def resolved_eval(params: dict) -> dict:
         out["instructions_file"] = params["instructions_file"]  # its content is the input, not its name
     out["eval"] = _what(asdict(EvalConfig(policy="<policy>", out="<out>", **p)))
     return out
+
+
+def _without_neutral(values: dict, neutral: dict) -> dict:
+    """`values` without the fields that sit at their neutral value (`NEUTRAL_ADDITIONS`)."""
+    return {k: v for k, v in values.items() if not (k in neutral and v == neutral[k])}
 
 
 def resolved_training(train, cameras: list[str], image_size: int, pretrained: bool = False) -> dict:

@@ -66,6 +66,11 @@ def train_generalist(tc: GeneralistTrainConfig, resume: bool = False, progress: 
     return run_training(tc, build_task, resume, progress)
 
 
+def _state_dim(ds: LeRobotDataset) -> int:
+    """Dimensions of the dataset's robot state (0: it has none)."""
+    return int(ds.features[STATE_KEY]["shape"][0]) if STATE_KEY in ds.features else 0
+
+
 def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.device) -> GeneralistPolicy:
     """The trained generalist of `tc.init_from`, checked against the dataset, ready to train on."""
     try:
@@ -98,7 +103,7 @@ def start_from(tc: GeneralistTrainConfig, ds: LeRobotDataset, device: torch.devi
     base.extra.update(dataset=str(ds.root), image_size=size, init_from=str(tc.init_from),
                       augmentation=tc.augmentation)
     aux = getattr(gcfg, "aux_state_dim", 0)
-    state_dim = int(ds.features[STATE_KEY]["shape"][0]) if STATE_KEY in ds.features else 0
+    state_dim = _state_dim(ds)
     if aux and aux != state_dim:  # the head is training-only; another robot's state cannot feed it
         print(f"init_from: the auxiliary state head is dropped: it regresses a {aux}-d state, the dataset's "
               f"{STATE_KEY!r} has {state_dim or 'no'} dimensions", flush=True)
@@ -128,7 +133,7 @@ def build_task(tc: GeneralistTrainConfig, device: torch.device) -> TrainTask:
 
     aux_dim = getattr(gcfg, "aux_state_dim", 0)
     if aux_dim:  # the auxiliary head's target: the state at the chunk's first frame, in [-1, 1]
-        have = int(ds.features[STATE_KEY]["shape"][0]) if STATE_KEY in ds.features else 0
+        have = _state_dim(ds)
         if have != aux_dim:
             raise ValueError(f"generalist config: aux_state_dim is {aux_dim}, but the dataset's {STATE_KEY!r} has "
                              f"{have or 'no'} dimensions; set aux_state_dim to {have} or 0")
