@@ -75,6 +75,7 @@ def test_quickstart_fine_tunes_a_pretrained_generalist_from_another_camera(tmp_p
     assert summary["policy_kind"] == "dual" and summary["plan"]["pretrained_generalist"] == str(dual["generalist"])
     gtc = json.loads((out / "generalist" / "train_config.json").read_text())
     assert gtc["init_from"] == str(dual["generalist"])
+    assert gtc["lr"] == 3e-4  # the C2 fine-tuning recipe, not the from-scratch rate
     tuned = json.loads(next((out / "generalist" / "checkpoints").glob("step-*/pretrained_model/config.json")).read_text())
     assert tuned["generalist"]["image_keys"] == ["observation.images.topview"]
     assert tuned["extra"]["camera_map"] == {"observation.images.topview": "observation.images.cam"}

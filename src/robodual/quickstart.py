@@ -1,7 +1,7 @@
 """`robodual quickstart`: the whole dual-system pipeline on an embedded default, on a CPU.
 
 Collects scripted Meta-World demonstrations, trains the tiny VLA generalist on them (or, with
-`generalist="tiny-mt50"`, fine-tunes the shipped pretrained one, whose 41 pretraining tasks
+`generalist="tiny-mt50-aux"`, fine-tunes a shipped pretrained one, whose 41 pretraining tasks
 exclude the quickstart's), caches its outputs on every training frame, trains the `cpu` preset
 specialist conditioned on them (latency-aware), and evaluates the dual policy, the generalist
 running asynchronously on simulated time, on seeds the demonstrations never used.
@@ -58,8 +58,10 @@ class QuickstartPlan:
 
 
 DUAL = QuickstartPlan()
-# The dual quickstart on a pretrained generalist (`--generalist NAME|DIR`): a short fine-tune.
-FINE_TUNED = QuickstartPlan(pretrained_generalist="tiny-mt50", generalist_steps=500)
+# The dual quickstart on a pretrained generalist (`--generalist NAME|DIR`): a short fine-tune, with
+# the recipe the C2 experiments measured (1000 steps at lr 3e-4, a tenth of them warm-up): at the
+# from-scratch rate 1e-3 for 500 steps, tiny-mt50's fine-tune solved no episode alone (docs/quickstart.md).
+FINE_TUNED = QuickstartPlan(pretrained_generalist="tiny-mt50-aux", generalist_steps=1000, generalist_lr=3e-4)
 # Measured on this plan with guidance 1 (README); scale 3 on every step, the paper's, did worse.
 SPECIALIST_ONLY = QuickstartPlan(dual=False, sampling=SamplingOptions(guidance_scale=1.0),
                                  instruction_augmentation=False, text_pooling="tokens")
@@ -111,7 +113,7 @@ def run_quickstart(out: str | Path, threads: int | None = None, fast: bool = Fal
                    generalist_steps: int | None = None) -> dict:
     """Run the quickstart into `out`. generalist: a pretrained generalist to fine-tune (a shipped
     name or a directory) instead of training one from scratch ("scratch", the default);
-    generalist_steps: its steps (default 500 fine-tuning, 3000 from scratch)."""
+    generalist_steps: its steps (default 1000 fine-tuning, 3000 from scratch)."""
     import torch
 
     from .envs.collect import collect

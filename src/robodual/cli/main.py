@@ -277,11 +277,11 @@ def _add_quickstart(sub) -> None:
     q.add_argument("--threads", type=int, default=None)
     q.add_argument("--fast", action="store_true", help="a tiny smoke-test version (minutes, no learning expected)")
     q.add_argument("--generalist", default=None, metavar="NAME|DIR",
-                   help="fine-tune this pretrained generalist (a shipped name such as tiny-mt50, or a generalist "
+                   help="fine-tune this pretrained generalist (a shipped name such as tiny-mt50-aux, or a generalist "
                         "directory) instead of training one from scratch ('scratch', the default)")
     q.add_argument("--generalist-steps", type=int, default=None,
                    help="the generalist's training steps (default 3000) or, with --generalist NAME, fine-tuning steps "
-                        "(default 500)")
+                        "(default 1000, at lr 3e-4)")
     q.add_argument("--specialist-only", action="store_true",
                    help="no generalist: train and evaluate the specialist alone (about half the time)")
     q.set_defaults(fn=cmd_quickstart)
