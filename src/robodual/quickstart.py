@@ -59,8 +59,8 @@ class QuickstartPlan:
 
 DUAL = QuickstartPlan()
 # The dual quickstart on a pretrained generalist (`--generalist NAME|DIR`): a short fine-tune, with
-# the recipe the C2 experiments measured (1000 steps at lr 3e-4, a tenth of them warm-up): at the
-# from-scratch rate 1e-3 for 500 steps, tiny-mt50's fine-tune solved no episode alone (docs/quickstart.md).
+# the recipe the C2 experiments measured (1000 steps at lr 3e-4, a tenth of them warm-up; with it
+# tiny-mt50-aux's fine-tune solves 31-54% of their episodes alone, docs/experiments.md).
 FINE_TUNED = QuickstartPlan(pretrained_generalist="tiny-mt50-aux", generalist_steps=1000, generalist_lr=3e-4)
 # Measured on this plan with guidance 1 (README); scale 3 on every step, the paper's, did worse.
 SPECIALIST_ONLY = QuickstartPlan(dual=False, sampling=SamplingOptions(guidance_scale=1.0),
