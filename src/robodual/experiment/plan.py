@@ -96,7 +96,8 @@ def resolved_eval(params: dict) -> dict:
 
 
 def _without_neutral(values: dict, neutral: dict) -> dict:
-    """`values` without the fields that sit at their neutral value (`NEUTRAL_ADDITIONS`)."""
+    """`values` without the fields that sit at their value in `neutral` (`NEUTRAL_ADDITIONS`,
+    `NEUTRAL_MODEL_ADDITIONS`), so that adding such a field leaves existing hashes unchanged."""
     return {k: v for k, v in values.items() if not (k in neutral and v == neutral[k])}
 
 
