@@ -207,6 +207,15 @@ def test_only_keeps_what_the_named_policies_need_with_the_full_plans_directories
     for s in part.steps:
         assert all(d.hash in seen for d in s.deps.values()), s.title
         seen.add(s.hash)
+    # NAME@SIZE: that policy's steps at one size, with the full plan's hashes
+    one = Plan(cfg).select(["dual@1"])
+    assert all(s.hash in full for s in one.steps)
+    assert [s.title for s in one.steps if s.kind == "eval"] == ["eval dual @ 1 (train)"]
+    assert not any("@ 2" in s.title for s in one.steps)
+    assert {s.hash for s in Plan(cfg).select(["dual@1", "dual"]).steps} == {s.hash for s in Plan(cfg).select(["dual"]).steps}
+    for bad in ("dual@3", "dual@x", "dual-no-latents@1"):
+        with pytest.raises(ValueError, match="the size after '@' must be one of"):
+            Plan(cfg).select([bad])
     with_gen = Plan(cfg).select(["dual", "generalist", "bench"])
     kinds = [s.kind for s in with_gen.steps]
     assert kinds.count("bench") == 1 and any(s.title.startswith("eval generalist") for s in with_gen.steps)

@@ -487,9 +487,10 @@ def _add_experiment(sub) -> None:
                     help="the result store: finished evaluations are kept there (small, to commit) and reused by "
                          "hash (default: results/<config name>/ beside the config file)")
     xr.add_argument("--no-results", action="store_true", help="use no result store")
-    xr.add_argument("--only", default=None, metavar="NAME,...",
-                    help="run only what these policies (or bench) need: their training, evaluation and the steps "
-                         "those read from, in the whole config's step directories (a later full run reuses them)")
+    xr.add_argument("--only", default=None, metavar="NAME[@SIZE],...",
+                    help="run only what these policies (or bench) need (NAME@SIZE: at that data size only): their "
+                         "training, evaluation and the steps those read from, in the whole config's step directories "
+                         "(a later full run reuses them)")
     xr.set_defaults(fn=cmd_experiment_run)
     xrep = xsub.add_parser("report", help="write DIR/results.json and DIR/report.html from the finished steps "
                                           "(with --config, also from the config's committed result store)")

@@ -196,22 +196,40 @@ class Plan:
     def select(self, names: list[str]) -> "Plan":
         """Keep only what the policies `names` need (the name "bench" stands for the benchmark):
         their training and evaluation steps and, transitively, every step those read from (a
-        dual policy's generalist is trained, and evaluated only if it is named too). The steps
-        kept are the full plan's, with the same hashes and directories, so a later run of the
-        whole config reuses them. Returns the plan itself."""
-        valid = [p.name for p in self.cfg.policies] + (["bench"] if self.cfg.bench.enabled else [])
+        dual policy's generalist is trained, and evaluated only if it is named too). `NAME@N`
+        keeps that policy's steps at data size N only (N one of its sizes). The steps kept are the
+        full plan's, with the same hashes and directories, so a later run of the whole config
+        reuses them (running a one-size copy of the config instead would change the evaluations'
+        hashes: videos are recorded at the largest size only). Returns the plan itself."""
+        by = {p.name: p for p in self.cfg.policies}
+        valid = list(by) + (["bench"] if self.cfg.bench.enabled else [])
         names = [str(n).strip() for n in names if str(n).strip()]
-        unknown = [n for n in names if n not in valid]
+        unknown = [n for n in names if n.partition("@")[0] not in valid]
         if not names or unknown:
-            raise ValueError(f"experiment: --only must name policies of the config (or bench), comma-separated; "
-                             f"{'unknown: ' + ', '.join(unknown) if unknown else 'none given'}; valid: {', '.join(valid)}")
-        chosen = set(names)
+            raise ValueError(f"experiment: --only must name policies of the config (or bench), comma-separated, each "
+                             f"optionally NAME@SIZE; {'unknown: ' + ', '.join(unknown) if unknown else 'none given'}; "
+                             f"valid: {', '.join(valid)}")
+        chosen: dict[str, set[int] | None] = {}  # policy -> the sizes kept (None: all)
+        for n in names:
+            name, at, size = n.partition("@")
+            if not at:
+                chosen[name] = None
+                continue
+            sizes = (by[name].sizes or self.cfg.data.sizes) if name in by else []
+            if not size.isdigit() or int(size) not in sizes:
+                raise ValueError(f"experiment: --only {n}: the size after '@' must be one of {name}'s data sizes "
+                                 f"{sorted(sizes)}; got {size!r}")
+            if name in chosen and chosen[name] is None:
+                continue
+            chosen.setdefault(name, set()).add(int(size))
 
         def wanted(s: Step) -> bool:
             for lab in s.labels:
                 if lab.get("pretrain"):
                     continue  # pretraining is kept only as a dependency of what is chosen
-                if lab.get("policy") in chosen and (s.kind == "eval" or s.kind.startswith("train")):
+                pol = lab.get("policy")
+                if pol in chosen and (s.kind == "eval" or s.kind.startswith("train")) and (
+                        chosen[pol] is None or lab.get("size") in chosen[pol]):
                     return True
                 if lab.get("bench") and "bench" in chosen:
                     return True
