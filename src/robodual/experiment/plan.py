@@ -215,10 +215,10 @@ class Plan:
             if not at:
                 chosen[name] = None
                 continue
-            sizes = (by[name].sizes or self.cfg.data.sizes) if name in by else []
+            sizes = self.cfg.sizes_of(by[name]) if name in by else []
             if not size.isdigit() or int(size) not in sizes:
                 raise ValueError(f"experiment: --only {n}: the size after '@' must be one of {name}'s data sizes "
-                                 f"{sorted(sizes)}; got {size!r}")
+                                 f"{sizes}; got {size!r}")
             if name in chosen and chosen[name] is None:
                 continue
             chosen.setdefault(name, set()).add(int(size))
